@@ -1,0 +1,3 @@
+"""borejax: BoRe-Depth in JAX/Flax."""
+
+__version__ = "0.1.0"
