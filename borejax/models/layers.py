@@ -1,0 +1,200 @@
+"""Small layers shared by the borejax networks, written to be exact and ONNX-export friendly.
+
+Everything is NHWC. PyTorch-parity details live here once: explicit (symmetric) conv padding,
+reflection padding, exact GELU, Hardswish, and 2x bilinear upsampling with half-pixel centres.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import contextvars
+from typing import Callable, Iterator, Sequence
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+# PyTorch BatchNorm2d(momentum=0.1, eps=1e-5) in flax terms.
+BN_MOMENTUM = 0.9
+BN_EPS = 1e-5
+LN_EPS = 1e-6  # the LayerNorms of the MPViT blocks
+
+
+def hardswish(x: jax.Array) -> jax.Array:
+    """x · relu6(x + 3) / 6, as torch.nn.Hardswish."""
+    return x * jnp.clip(x + 3.0, 0.0, 6.0) * (1.0 / 6.0)
+
+
+def gelu(x: jax.Array) -> jax.Array:
+    """Exact GELU, x·(1 + erf(x/√2))/2, as torch.nn.GELU() computes it — not the tanh approximation.
+    (jax.nn.gelu(approximate=False) goes through erfc, about 3x slower on CPU.)"""
+    return 0.5 * x * (1.0 + jax.lax.erf(x * np.float32(np.sqrt(0.5))))
+
+
+def elu(x: jax.Array) -> jax.Array:
+    return jax.nn.elu(x)
+
+
+def relu(x: jax.Array) -> jax.Array:
+    return jax.nn.relu(x)
+
+
+def reflect_pad(x: jax.Array, pad: int = 1) -> jax.Array:
+    """Reflection padding of H and W (torch.nn.ReflectionPad2d)."""
+    return jnp.pad(x, ((0, 0), (pad, pad), (pad, pad), (0, 0)), mode="reflect")
+
+
+def _upsample2x_axis(x: jax.Array, axis: int) -> jax.Array:
+    """2x linear upsampling along one axis, half-pixel centres, edges clamped.
+
+    Output 2i samples source i - 1/4, output 2i+1 samples i + 1/4; PyTorch clamps the source index
+    at the borders, which is what repeating the edge sample gives. Static slices only, so the graph
+    exports with a symbolic batch.
+    """
+    n = x.shape[axis]
+    first = jax.lax.slice_in_dim(x, 0, 1, axis=axis)
+    last = jax.lax.slice_in_dim(x, n - 1, n, axis=axis)
+    prev = jnp.concatenate([first, jax.lax.slice_in_dim(x, 0, n - 1, axis=axis)], axis=axis)
+    nxt = jnp.concatenate([jax.lax.slice_in_dim(x, 1, n, axis=axis), last], axis=axis)
+    even = 0.25 * prev + 0.75 * x
+    odd = 0.75 * x + 0.25 * nxt
+    out = jnp.stack([even, odd], axis=axis + 1)
+    shape = list(x.shape)
+    shape[axis] = 2 * n
+    return out.reshape(shape)
+
+
+def upsample2x_bilinear(x: jax.Array) -> jax.Array:
+    """2x bilinear upsampling of (B, H, W, C), as F.interpolate(scale_factor=2, mode="bilinear",
+    align_corners=False)."""
+    return _upsample2x_axis(_upsample2x_axis(x, 1), 2)
+
+
+def check_multiple_of_32(x: jax.Array, what: str) -> None:
+    """Raise a ValueError naming the shape when H or W is not a multiple of 32."""
+    if x.ndim != 4:
+        raise ValueError(f"{what}: expected an NHWC batch (B, H, W, C), got shape {tuple(x.shape)}")
+    h, w = x.shape[1], x.shape[2]
+    if h % 32 or w % 32:
+        raise ValueError(
+            f"{what}: input height and width must be multiples of 32, got shape {tuple(x.shape)} "
+            f"(H={h}, W={w}); resize or pad the image, e.g. to {max(32, round(h / 32) * 32)}x"
+            f"{max(32, round(w / 32) * 32)}"
+        )
+
+
+_DEPTHWISE_IMPL = contextvars.ContextVar("borejax_depthwise_impl", default="auto")
+
+
+@contextlib.contextmanager
+def depthwise_impl(impl: str) -> Iterator[None]:
+    """Choose how depthwise convs are traced: "shifted" (a sum of k² shifted, scaled copies: on
+    XLA:CPU 10-30x faster than a grouped conv), "conv" (one grouped conv: what an ONNX / TensorRT
+    export wants) or "auto" (shifted on CPU, conv elsewhere). Same variables either way."""
+    if impl not in ("auto", "shifted", "conv"):
+        raise ValueError(f"depthwise impl must be 'auto', 'shifted' or 'conv', got {impl!r}")
+    token = _DEPTHWISE_IMPL.set(impl)
+    try:
+        yield
+    finally:
+        _DEPTHWISE_IMPL.reset(token)
+
+
+def _use_shifted() -> bool:
+    impl = _DEPTHWISE_IMPL.get()
+    return impl == "shifted" or (impl == "auto" and jax.default_backend() == "cpu")
+
+
+class DepthwiseConv(nn.Module):
+    """Depthwise k x k conv with channel multiplier `features // C_in` (output o reads input
+    o // multiplier, as PyTorch groups=C_in), zero padding `padding`, variables as nn.Conv's."""
+
+    features: int
+    kernel_size: int = 3
+    stride: int = 1
+    padding: int | None = None
+    use_bias: bool = True
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        k, s = self.kernel_size, self.stride
+        p = k // 2 if self.padding is None else self.padding
+        c = x.shape[-1]
+        if self.features % c:
+            raise ValueError(f"depthwise conv: {self.features} outputs is not a multiple of {c} inputs")
+        kernel = self.param("kernel", nn.initializers.lecun_normal(), (k, k, 1, self.features), jnp.float32)
+        if _use_shifted():
+            xp = jnp.pad(x, ((0, 0), (p, p), (p, p), (0, 0)))
+            if self.features != c:
+                xp = jnp.repeat(xp, self.features // c, axis=-1)
+            h_out = (x.shape[1] + 2 * p - k) // s + 1
+            w_out = (x.shape[2] + 2 * p - k) // s + 1
+            y = None
+            for i in range(k):
+                for j in range(k):
+                    tap = jax.lax.slice(
+                        xp, (0, i, j, 0), (xp.shape[0], i + s * (h_out - 1) + 1, j + s * (w_out - 1) + 1, xp.shape[3]),
+                        (1, s, s, 1))
+                    y = tap * kernel[i, j, 0] if y is None else y + tap * kernel[i, j, 0]
+        else:
+            y = jax.lax.conv_general_dilated(
+                x, kernel, (s, s), ((p, p), (p, p)), dimension_numbers=("NHWC", "HWIO", "NHWC"),
+                feature_group_count=c)
+        if self.use_bias:
+            y = y + self.param("bias", nn.initializers.zeros_init(), (self.features,), jnp.float32)
+        return y
+
+
+def conv(features: int, kernel_size: int = 1, *, stride: int = 1, padding: int | None = None,
+         groups: int = 1, use_bias: bool = True, name: str | None = None) -> nn.Conv:
+    """A flax Conv named like the PyTorch layer it mirrors (padding defaults to k // 2).
+    Depthwise (`groups` = input channels) convs are a `DepthwiseConv`; pass `groups` for those."""
+    p = kernel_size // 2 if padding is None else padding
+    if groups > 1:
+        return DepthwiseConv(features, kernel_size, stride, p, use_bias, name=name)
+    return nn.Conv(
+        features,
+        (kernel_size, kernel_size),
+        strides=(stride, stride),
+        padding=((p, p), (p, p)),
+        feature_group_count=groups,
+        use_bias=use_bias,
+        name=name,
+    )
+
+
+def batch_norm(train: bool, name: str | None = None) -> nn.BatchNorm:
+    return nn.BatchNorm(use_running_average=not train, momentum=BN_MOMENTUM, epsilon=BN_EPS, name=name)
+
+
+class ConvBN(nn.Module):
+    """Conv (no bias) + BatchNorm + optional activation: MPViT's Conv2d_BN (`conv`, `bn`)."""
+
+    features: int
+    kernel_size: int = 1
+    stride: int = 1
+    padding: int = 0
+    act: Callable[[jax.Array], jax.Array] | None = None
+
+    @nn.compact
+    def __call__(self, x: jax.Array, train: bool = False) -> jax.Array:
+        x = conv(self.features, self.kernel_size, stride=self.stride, padding=self.padding,
+                 use_bias=False, name="conv")(x)
+        x = batch_norm(train, name="bn")(x)
+        return self.act(x) if self.act is not None else x
+
+
+def concat_channels(xs: Sequence[jax.Array]) -> jax.Array:
+    return jnp.concatenate(list(xs), axis=-1)
+
+
+IMAGENET_MEAN = (0.485, 0.456, 0.406)
+IMAGENET_STD = (0.229, 0.224, 0.225)
+
+
+def normalize_image(img: jax.Array) -> jax.Array:
+    """[0, 1] RGB (..., 3) → ImageNet-normalised."""
+    mean = jnp.asarray(IMAGENET_MEAN, dtype=img.dtype)
+    std = jnp.asarray(IMAGENET_STD, dtype=img.dtype)
+    return (img - mean) / std

@@ -1,0 +1,66 @@
+#!/usr/bin/env python
+"""borejax benchmarks, one section per subcommand; prints markdown tables, optionally JSON.
+
+  python tools/bench.py model                    # DepthNet latency at 256x320 and 256x832
+  python tools/bench.py model --quick            # a few iterations: checks that it runs
+  python tools/bench.py model --json bench.json  # also write the numbers as JSON
+
+Every section is a module in tools/benchlib/ with DESCRIPTION, add_arguments(parser) and
+run(args) -> {"rows": [...], "columns": [(key, header), ...], "notes": [...], ...}; add it to
+SECTIONS below. Numbers belong in BENCHMARKS.md only with the command that produced them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import pathlib
+import sys
+
+HERE = pathlib.Path(__file__).resolve().parent
+for path in (HERE, HERE.parent):  # benchlib, and borejax from a checkout without installing
+    if str(path) not in sys.path:
+        sys.path.insert(0, str(path))
+
+from benchlib import common  # noqa: E402
+
+# section name → module under tools/benchlib/
+SECTIONS = {
+    "model": "benchlib.model",
+}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], epilog=__doc__.split("\n\n", 1)[1],
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    common_args = argparse.ArgumentParser(add_help=False)
+    common_args.add_argument("--quick", action="store_true", help="few iterations, to check that the section runs")
+    common_args.add_argument("--json", type=pathlib.Path, metavar="FILE", help="also write the results to FILE")
+    sub = parser.add_subparsers(dest="section", required=True, metavar="SECTION")
+    for name, module_name in SECTIONS.items():
+        module = importlib.import_module(module_name)
+        section = sub.add_parser(name, help=module.DESCRIPTION, description=module.DESCRIPTION, parents=[common_args])
+        module.add_arguments(section)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    module = importlib.import_module(SECTIONS[args.section])
+    result = module.run(args)
+    result = {"section": args.section, "quick": args.quick, "machine": common.machine(), **result}
+    print(f"## {args.section}\n")
+    print(common.markdown_table(result["rows"], result["columns"]))
+    for note in result.get("notes", []):
+        print(f"\n- {note}")
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        payload = dict(result, columns=[list(c) for c in result["columns"]])
+        args.json.write_text(json.dumps(payload, indent=2) + "\n")
+        print(f"\nwrote {args.json}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
