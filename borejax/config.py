@@ -1,0 +1,72 @@
+"""Shared defaults for every training config in configs/ (not a config to run on its own).
+
+Each runnable config imports `base_config()` and overrides what differs.
+"""
+
+import ml_collections
+
+
+def base_config() -> ml_collections.ConfigDict:
+    c = ml_collections.ConfigDict()
+    c.seed = 0
+    # teacher -> stage1 -> stage2 when "all"; otherwise one of them.
+    c.stage = "all"
+
+    c.data = ml_collections.ConfigDict()
+    # "synthetic" generates the built-in dataset on first use; "folder" reads an SC-Depth layout.
+    c.data.kind = "synthetic"
+    c.data.root = ""  # SC-Depth layout root for kind="folder"; synthetic: cache dir override
+    c.data.height = 128
+    c.data.width = 160
+    c.data.frame_k = 1
+    c.data.num_refs = 2
+    # Sizes of the built-in synthetic dataset (borejax.data.synthetic.SyntheticConfig fields);
+    # a non-default set is cached beside the default one.
+    c.data.synthetic = ml_collections.ConfigDict(dict(
+        scenes=10, val_scenes=2, test_scenes=2, frames=48, test_frames=20, height=128, width=160, seed=0))
+    c.data.pseudo_dir = "pseudo_depth"
+    c.data.augment = True
+    c.data.num_workers = 2
+    # Validation protocol for borejax.metrics.depth_errors: "nyu", "kitti" or "synthetic".
+    c.data.val_protocol = "synthetic"
+    c.data.val_max_batches = 0  # 0 = every validation image
+    c.data.val_batch_size = 4
+    c.data.num_val_images = 4  # colour-mapped depth images per epoch in TensorBoard
+
+    c.model = ml_collections.ConfigDict()
+    c.model.encoder = "mpvit_tiny"
+    c.model.teacher_encoder = "mpvit_tiny_mlp4"
+    c.model.num_classes = 7  # segmentation classes of the teacher's labels (synthetic: 7)
+    # Optional converted checkpoints (tools/convert_checkpoint.py output directories).
+    c.model.init_depth = ""     # DepthNet (or an ImageNet MPViT encoder) to start stage 1 from
+    c.model.init_pose = ""      # PoseNet (e.g. torchvision ResNet18) to start stage 1 from
+    c.model.teacher_checkpoint = ""  # a trained teacher SegNet: skips the teacher stage
+
+    c.batch_size = 4
+
+    c.optim = ml_collections.ConfigDict()
+    c.optim.lr = 1e-4
+    c.optim.b1 = 0.9
+    c.optim.b2 = 0.999
+
+    # Loss weights (borejax.losses.LossWeights); `semantic` is used in stage 2 only.
+    c.loss = ml_collections.ConfigDict()
+    c.loss.photo = 1.0
+    c.loss.geometry = 1.0
+    c.loss.boundary = 1.0
+    c.loss.theta = 0.1
+    c.loss.vartheta = 0.1
+    c.loss.semantic = 0.01
+    c.loss.smooth = 0.0
+    c.loss.normal_l1 = 0.0
+    c.loss.mask_rank = 0.0
+    c.loss.normal_rank = 0.0
+
+    # Per stage: epochs and steps per epoch (0 = one pass over the training samples).
+    c.teacher = ml_collections.ConfigDict(dict(epochs=2, steps_per_epoch=0, lr=3e-4))
+    c.stage1 = ml_collections.ConfigDict(dict(epochs=4, steps_per_epoch=0, lr=1e-4))
+    c.stage2 = ml_collections.ConfigDict(dict(epochs=2, steps_per_epoch=0, lr=1e-4))
+
+    c.log_every = 10
+    c.checkpoint_every = 100  # steps; every epoch end is checkpointed too
+    return c

@@ -1,0 +1,471 @@
+"""DepthNet → ONNX (opset 17) for ONNX Runtime and TensorRT, checked before it is kept.
+
+The exported graph takes ``image``: float32 (N, 3, H, W), RGB in [0, 1] and returns ``depth``:
+float32 (N, 1, H, W), metres up to the model's scale. ImageNet normalisation and the NCHW ↔ NHWC
+transposes are inside the graph, so a deployment feeds raw frames. The route is jax2onnx at opset
+17 (the highest opset TensorRT 8.6 parses; jax2onnx defaults to 23), followed by the exact graph
+clean-up of ``borejax.export.graph`` (BatchNorm and constant folding, Transpose sinking, fused
+HardSwish / LayerNormalization / GELU, Resize and Pad for the decoder's upsampling and reflection
+padding, MatMul for Einsum). Two work-arounds for jax2onnx 0.17.1 apply during the trace only:
+a softmax over several axes is traced as one softmax over their flattened product (jax2onnx
+lowers single-axis softmax only), and jax2onnx's own Transpose passes are skipped (quadratic in
+the graph size and they leave stale shapes; ``sink_transposes`` replaces them).
+
+Before a file is kept: ``onnx.checker`` (full check), a list of the op types against
+``tensorrt_ops.txt`` (ops that TensorRT 8.6 and 10 parse) and an ONNX Runtime run compared with
+the jitted JAX model (max relative error on depth ≤ ``rtol``, 1e-4 by default). The file is written
+under a temporary name and renamed, and weights are stored inside it (one self-contained file).
+
+Library use::
+
+    from borejax.checkpoint import load_variables
+    from borejax.export.onnx import export_depthnet
+    variables, meta = load_variables("runs/nyu")
+    report = export_depthnet(variables, encoder=meta["encoder"], height=256, width=320,
+                             output="depthnet.onnx", dynamic_batch=True, fp16=True)
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import pathlib
+import tempfile
+import time
+from typing import Any, Callable, Mapping
+
+import numpy as np
+import onnx
+from onnx import TensorProto, helper, numpy_helper
+
+from borejax.export import graph as graph_opt
+
+__all__ = [
+    "OPSET",
+    "INPUT_NAME",
+    "OUTPUT_NAME",
+    "ExportError",
+    "tensorrt_ops",
+    "check_tensorrt_compat",
+    "depth_graph_fn",
+    "trace_onnx",
+    "ort_session",
+    "run_onnx",
+    "set_io_shapes",
+    "to_float16",
+    "relative_error",
+    "save_atomic",
+    "export_depthnet",
+]
+
+OPSET = 17
+INPUT_NAME = "image"
+OUTPUT_NAME = "depth"
+_TRT_OPS_FILE = pathlib.Path(__file__).with_name("tensorrt_ops.txt")
+
+
+class ExportError(RuntimeError):
+    """The exported graph failed a check (checker, TensorRT op list, parity); nothing was written."""
+
+
+def tensorrt_ops(path: str | os.PathLike | None = None) -> frozenset[str]:
+    """The ONNX op types that TensorRT 8.6 and 10.x parse (``tensorrt_ops.txt``)."""
+    text = pathlib.Path(path or _TRT_OPS_FILE).read_text()
+    return frozenset(line.split("#", 1)[0].strip() for line in text.splitlines()
+                     if line.split("#", 1)[0].strip())
+
+
+def check_tensorrt_compat(model: onnx.ModelProto, allowed: frozenset[str] | None = None) -> list[str]:
+    """Problems that would stop the TensorRT ONNX parser (empty list: none found).
+
+    Checks the op types against the list, the opset, non-default domains and the per-op
+    restrictions of onnx-tensorrt that an exporter can violate: Conv / ConvTranspose weights,
+    Slice / Squeeze / Unsqueeze axes, Pad pads, Resize scales and TopK's K must be constants; Pad
+    without an axes input and in constant / reflect / edge mode; Resize nearest / linear with a
+    supported coordinate transformation; Einsum without ellipsis.
+    """
+    allowed = tensorrt_ops() if allowed is None else allowed
+    problems = []
+    opset = next((o.version for o in model.opset_import if o.domain in ("", "ai.onnx")), None)
+    if opset is None or opset > OPSET:
+        problems.append(f"default-domain opset is {opset}; TensorRT 8.6 parses up to {OPSET}")
+    g = model.graph
+    consts = {t.name for t in g.initializer} | {o for n in g.node if n.op_type == "Constant" for o in n.output}
+    for n in g.node:
+        where = f"{n.op_type} node {n.name or n.output[0]!r}"
+        if n.domain not in ("", "ai.onnx"):
+            problems.append(f"{where}: custom domain {n.domain!r}")
+            continue
+        if n.op_type not in allowed:
+            problems.append(f"{where}: op type not in the TensorRT list {_TRT_OPS_FILE.name}")
+        if n.op_type in ("Conv", "ConvTranspose") and n.input[1] not in consts:
+            problems.append(f"{where}: weights {n.input[1]!r} are not an initializer")
+        if n.op_type == "Slice" and len(n.input) > 3 and n.input[3] and n.input[3] not in consts:
+            problems.append(f"{where}: axes are not constant")
+        if n.op_type in ("Squeeze", "Unsqueeze") and len(n.input) > 1 and n.input[1] not in consts:
+            problems.append(f"{where}: axes are not constant")
+        if n.op_type == "TopK" and n.input[1] not in consts:
+            problems.append(f"{where}: K is not constant")
+        if n.op_type == "Pad":
+            mode = next((helper.get_attribute_value(a) for a in n.attribute if a.name == "mode"), b"constant")
+            if n.input[1] not in consts:
+                problems.append(f"{where}: pads are not constant")
+            if len(n.input) > 3 and n.input[3]:
+                problems.append(f"{where}: an axes input (TensorRT < 10.4 cannot parse it)")
+            if (mode.decode() if isinstance(mode, bytes) else mode) not in ("constant", "reflect", "edge"):
+                problems.append(f"{where}: pad mode {mode!r}")
+        if n.op_type == "Resize":
+            attrs = {a.name: helper.get_attribute_value(a) for a in n.attribute}
+            attrs = {k: (v.decode() if isinstance(v, bytes) else v) for k, v in attrs.items()}
+            if attrs.get("mode", "nearest") not in ("nearest", "linear"):
+                problems.append(f"{where}: resize mode {attrs.get('mode')!r}")
+            if attrs.get("coordinate_transformation_mode", "half_pixel") not in (
+                    "half_pixel", "pytorch_half_pixel", "tf_half_pixel_for_nn", "asymmetric", "align_corners"):
+                problems.append(f"{where}: coordinate_transformation_mode {attrs['coordinate_transformation_mode']!r}")
+            if not any(i in consts for i in n.input[2:] if i):
+                problems.append(f"{where}: scales / sizes are not constant")
+        if n.op_type == "Einsum":
+            eq = helper.get_attribute_value(n.attribute[0])
+            if "..." in (eq.decode() if isinstance(eq, bytes) else eq):
+                problems.append(f"{where}: Einsum with ellipsis")
+    return problems
+
+
+def depth_graph_fn(model: Any, variables: Mapping[str, Any]) -> Callable:
+    """image (N, 3, H, W) RGB [0, 1] → depth (N, 1, H, W): what the ONNX graph computes."""
+    import jax.numpy as jnp
+
+    from borejax.models import normalize_image
+
+    def depth_nchw(image):
+        x = normalize_image(jnp.transpose(image, (0, 2, 3, 1)))
+        depth = model.apply(variables, x)
+        return jnp.transpose(depth, (0, 3, 1, 2))
+
+    return depth_nchw
+
+
+# jax2onnx's own Transpose clean-up passes: quadratic in the graph size (about three quarters of
+# the export time of DepthNet) and they leave stale NHWC shapes on rewritten values.
+# ``borejax.export.graph.sink_transposes`` does the same job after the trace.
+_SKIPPED_JAX2ONNX_PASSES = ("remove_redundant_transpose_reduce", "remove_redundant_transpose_add_forests",
+                            "remove_redundant_transpose_pairs")
+
+
+@contextlib.contextmanager
+def _without_jax2onnx_transpose_passes():
+    try:
+        from jax2onnx.converter import ir_optimizations as iro
+    except ImportError:  # another jax2onnx layout: keep its passes
+        yield
+        return
+    saved = getattr(iro, "_OPTIMIZER_PASSES", None)
+    if saved is None:
+        yield
+        return
+    iro._OPTIMIZER_PASSES = tuple(p for p in saved if getattr(p, "name", "") not in _SKIPPED_JAX2ONNX_PASSES)
+    try:
+        yield
+    finally:
+        iro._OPTIMIZER_PASSES = saved
+
+
+@contextlib.contextmanager
+def _export_layers():
+    """Trace depthwise convs as grouped convs (one ONNX Conv) rather than the CPU-fast shifted sum."""
+    from borejax.models import layers
+
+    impl = getattr(layers, "depthwise_impl", None)
+    if impl is None:
+        yield
+    else:
+        with impl("conv"):
+            yield
+
+
+def _single_axis_softmax(fn: Callable) -> Callable:
+    """``fn`` with ``jax.nn.softmax`` over several contiguous axes computed as one softmax over
+    their flattened product (the same numbers), for the duration of the trace.
+
+    jax2onnx 0.17.1 lowers ``jax.nn.softmax`` only for a single axis (NotImplementedError
+    otherwise); it patches ``jax.nn.softmax`` while tracing, so the wrapper is installed inside the
+    traced function, on top of jax2onnx's patch. A model that already reshapes its tokens to one
+    axis is unaffected.
+    """
+    import jax
+
+    def traced(*args):
+        inner = jax.nn.softmax
+
+        def softmax(x, axis=-1, **kwargs):
+            if isinstance(axis, (tuple, list)) and len(axis) > 1:
+                axes = sorted(a % x.ndim for a in axis)
+                if axes == list(range(axes[0], axes[-1] + 1)):
+                    lo, hi = axes[0], axes[-1] + 1
+                    flat = x.reshape(x.shape[:lo] + (-1,) + x.shape[hi:])
+                    return inner(flat, axis=lo, **kwargs).reshape(x.shape)
+            return inner(x, axis=axis, **kwargs)
+
+        jax.nn.softmax = softmax
+        try:
+            return fn(*args)
+        finally:
+            jax.nn.softmax = inner
+
+    return traced
+
+
+def trace_onnx(fn: Callable, input_shape: tuple[int, int, int, int], *, dynamic_batch: bool = False,
+               opset: int = OPSET, optimize: bool = True) -> onnx.ModelProto:
+    """jax2onnx trace of ``fn`` (one NCHW float32 input) → ModelProto named image → depth."""
+    from jax2onnx import to_onnx
+
+    spec = (("N",) if dynamic_batch else (int(input_shape[0]),)) + tuple(int(d) for d in input_shape[1:])
+    with _export_layers(), _without_jax2onnx_transpose_passes():
+        model = to_onnx(_single_axis_softmax(fn), [spec], opset=opset, model_name="borejax_depthnet",
+                        input_names=[INPUT_NAME], output_names=[OUTPUT_NAME])
+    if optimize:
+        model = graph_opt.optimize(model)
+    model.producer_name = "borejax"
+    return model
+
+
+def set_io_shapes(model: onnx.ModelProto, batch: int | str, height: int, width: int) -> None:
+    """Declare ``image`` (batch, 3, H, W) and ``depth`` (batch, 1, H, W) (a str batch is symbolic)."""
+    for vi, channels in ((model.graph.input[0], 3), (model.graph.output[0], 1)):
+        shape = vi.type.tensor_type.shape
+        shape.ClearField("dim")
+        for d in (batch, channels, height, width):
+            dim = shape.dim.add()
+            if isinstance(d, str):
+                dim.dim_param = d
+            else:
+                dim.dim_value = int(d)
+
+
+def ort_session(model: onnx.ModelProto | str | os.PathLike, *, threads: int | None = None,
+                level: str = "all", profile_prefix: str | None = None):
+    """An ONNX Runtime CPU session (``threads`` intra-op threads; ``level`` basic/extended/all)."""
+    import onnxruntime as ort
+
+    so = ort.SessionOptions()
+    if threads:
+        so.intra_op_num_threads = threads
+        so.inter_op_num_threads = 1
+    so.graph_optimization_level = {
+        "disable": ort.GraphOptimizationLevel.ORT_DISABLE_ALL,
+        "basic": ort.GraphOptimizationLevel.ORT_ENABLE_BASIC,
+        "extended": ort.GraphOptimizationLevel.ORT_ENABLE_EXTENDED,
+        "all": ort.GraphOptimizationLevel.ORT_ENABLE_ALL,
+    }[level]
+    if profile_prefix:
+        so.enable_profiling = True
+        so.profile_file_prefix = profile_prefix
+    src = model.SerializeToString() if isinstance(model, onnx.ModelProto) else str(model)
+    return ort.InferenceSession(src, so, providers=["CPUExecutionProvider"])
+
+
+def run_onnx(model: onnx.ModelProto | str | os.PathLike, image: np.ndarray, *, threads: int | None = None) -> np.ndarray:
+    """Run the graph once on ``image`` (N, 3, H, W) float32 → depth (N, 1, H, W)."""
+    sess = ort_session(model, threads=threads)
+    return sess.run([OUTPUT_NAME], {INPUT_NAME: np.ascontiguousarray(image, np.float32)})[0]
+
+
+def relative_error(pred: np.ndarray, ref: np.ndarray) -> dict[str, float]:
+    """Element-wise |pred − ref| / |ref| (max and mean) and the max absolute error."""
+    pred = np.asarray(pred, np.float64)
+    ref = np.asarray(ref, np.float64)
+    rel = np.abs(pred - ref) / np.maximum(np.abs(ref), 1e-12)
+    return {"max_rel": float(rel.max()), "mean_rel": float(rel.mean()),
+            "max_abs": float(np.abs(pred - ref).max())}
+
+
+# ----------------------------------------------------------------------------------------------
+# float16 copy
+
+# Inputs that must stay float32 whatever the graph's precision (sizes / scales, not data).
+_KEEP_FLOAT32_INPUTS = {("Resize", 1), ("Resize", 2), ("Range", 0), ("Range", 1), ("Range", 2)}
+
+
+def to_float16(model: onnx.ModelProto) -> onnx.ModelProto:
+    """A float16 copy: float32 weights and activations become float16; ``image`` and ``depth``
+    stay float32 (a Cast at each end), so callers feed the same arrays as to the fp32 file."""
+    m = onnx.ModelProto()
+    m.CopyFrom(model)
+    g = m.graph
+    keep32 = {n.input[k] for n in g.node for (op, k) in _KEEP_FLOAT32_INPUTS
+              if n.op_type == op and len(n.input) > k}
+    for k, t in enumerate(g.initializer):
+        if t.data_type == TensorProto.FLOAT and t.name not in keep32:
+            g.initializer[k].CopyFrom(numpy_helper.from_array(numpy_helper.to_array(t).astype(np.float16), t.name))
+    for n in g.node:
+        for a in n.attribute:
+            if a.name == "to" and n.op_type == "Cast" and a.i == TensorProto.FLOAT:
+                a.i = TensorProto.FLOAT16
+            elif a.type == onnx.AttributeProto.TENSOR and a.t.data_type == TensorProto.FLOAT:
+                a.t.CopyFrom(numpy_helper.from_array(numpy_helper.to_array(a.t).astype(np.float16), a.t.name))
+    casts_in = []
+    for inp in g.input:
+        if inp.type.tensor_type.elem_type != TensorProto.FLOAT:
+            continue
+        half = inp.name + "_fp16"
+        for n in g.node:
+            for k, i in enumerate(n.input):
+                if i == inp.name:
+                    n.input[k] = half
+        casts_in.append(helper.make_node("Cast", [inp.name], [half], to=TensorProto.FLOAT16,
+                                         name=inp.name + "_to_fp16"))
+    casts_out = []
+    for out in g.output:
+        if out.type.tensor_type.elem_type != TensorProto.FLOAT:
+            continue
+        half = out.name + "_fp16"
+        for n in g.node:
+            for k, o in enumerate(n.output):
+                if o == out.name:
+                    n.output[k] = half
+            for k, i in enumerate(n.input):
+                if i == out.name:
+                    n.input[k] = half
+        casts_out.append(helper.make_node("Cast", [half], [out.name], to=TensorProto.FLOAT,
+                                          name=out.name + "_to_fp32"))
+    nodes = casts_in + list(g.node) + casts_out
+    del g.node[:]
+    g.node.extend(nodes)
+    del g.value_info[:]
+    return onnx.shape_inference.infer_shapes(m, strict_mode=True)
+
+
+# ----------------------------------------------------------------------------------------------
+# writing
+
+
+def save_atomic(model: onnx.ModelProto, path: str | os.PathLike) -> pathlib.Path:
+    """Write one self-contained .onnx file via a temporary name in the same folder, then rename."""
+    path = pathlib.Path(path)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    os.close(fd)
+    try:
+        onnx.save_model(model, tmp, save_as_external_data=False)
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+        raise
+    return path
+
+
+def _check_output_path(path: pathlib.Path) -> None:
+    if path.suffix != ".onnx":
+        raise ValueError(f"--output {path}: expected a file name ending in .onnx")
+    parent = path.parent if str(path.parent) else pathlib.Path(".")
+    if not parent.is_dir():
+        raise ValueError(f"--output {path}: folder {parent} does not exist")
+    if not os.access(parent, os.W_OK):
+        raise ValueError(f"--output {path}: folder {parent} is not writable")
+
+
+def export_depthnet(
+    variables: Mapping[str, Any],
+    *,
+    encoder: str = "mpvit_tiny",
+    height: int,
+    width: int,
+    output: str | os.PathLike,
+    dynamic_batch: bool = False,
+    batch_size: int = 1,
+    fp16: bool = False,
+    rtol: float = 1e-4,
+    optimize: bool = True,
+    seed: int = 0,
+    log: Callable[[str], None] | None = print,
+) -> dict[str, Any]:
+    """Export a DepthNet to ``output`` (and ``<stem>_fp16.onnx`` with ``fp16``) after the checks.
+
+    Args:
+      variables: DepthNet variables (``params``, ``batch_stats``).
+      height, width: network input size, multiples of 32.
+      dynamic_batch: symbolic batch dimension ``N``; otherwise the batch is ``batch_size``.
+      rtol: max element-wise relative error on depth, ONNX Runtime vs jitted JAX.
+
+    Returns:
+      a report dict: paths, op counts, node count, parity errors, fp16 errors, timings.
+
+    Raises:
+      ValueError for bad arguments (size, output path), ExportError when a check fails (nothing
+      is written then).
+    """
+    from borejax.models import DepthNet
+
+    say = log or (lambda _msg: None)
+    output = pathlib.Path(output)
+    _check_output_path(output)
+    if height <= 0 or width <= 0 or height % 32 or width % 32:
+        raise ValueError(f"--height/--width {height}x{width}: both must be positive multiples of 32")
+    if batch_size < 1:
+        raise ValueError(f"--batch-size {batch_size}: must be ≥ 1")
+    model = DepthNet(encoder=encoder)
+    fn = depth_graph_fn(model, variables)
+    report: dict[str, Any] = {"output": str(output), "opset": OPSET, "height": height, "width": width,
+                              "dynamic_batch": dynamic_batch, "encoder": encoder}
+
+    t0 = time.perf_counter()
+    say(f"tracing DepthNet({encoder}) at {height}x{width} with jax2onnx (opset {OPSET})...")
+    onnx_model = trace_onnx(fn, (batch_size, 3, height, width), dynamic_batch=dynamic_batch, optimize=False)
+    report["op_counts_traced"] = graph_opt.op_counts(onnx_model)
+    if optimize:
+        onnx_model = graph_opt.optimize(onnx_model)
+    set_io_shapes(onnx_model, "N" if dynamic_batch else batch_size, height, width)
+    report["export_s"] = time.perf_counter() - t0
+    try:
+        onnx.checker.check_model(onnx_model, full_check=True)
+    except onnx.checker.ValidationError as exc:
+        raise ExportError(f"onnx.checker rejected the exported graph: {exc}") from exc
+    problems = check_tensorrt_compat(onnx_model)
+    if problems:
+        raise ExportError("graph is not TensorRT-parseable:\n  " + "\n  ".join(problems))
+    report["op_counts"] = graph_opt.op_counts(onnx_model)
+    report["nodes"] = len(onnx_model.graph.node)
+
+    # Parity: a batch of 2 for a symbolic batch (checks that the batch really is free).
+    n_check = 2 if dynamic_batch else batch_size
+    image = np.random.default_rng(seed).uniform(0.0, 1.0, (n_check, 3, height, width)).astype(np.float32)
+    t0 = time.perf_counter()
+    from borejax.infer import depth_forward
+
+    # The reference is the model as trained and served in JAX (on CPU its depthwise convs run as
+    # shifted sums, not the grouped convs in the graph: an independent implementation).
+    depth_jax = np.asarray(depth_forward()(model, variables, np.transpose(image, (0, 2, 3, 1))))
+    depth_jax = np.transpose(depth_jax, (0, 3, 1, 2))
+    depth_ort = run_onnx(onnx_model, image)
+    report["check_s"] = time.perf_counter() - t0
+    if depth_ort.shape != (n_check, 1, height, width):
+        raise ExportError(f"ONNX Runtime returned depth of shape {depth_ort.shape}, expected "
+                          f"{(n_check, 1, height, width)}")
+    err = relative_error(depth_ort, depth_jax)
+    report["parity"] = err
+    say(f"onnxruntime vs JAX on depth: max rel {err['max_rel']:.2e}, mean rel {err['mean_rel']:.2e}")
+    if not np.isfinite(depth_ort).all() or err["max_rel"] > rtol:
+        raise ExportError(f"onnxruntime and JAX disagree: max relative depth error {err['max_rel']:.3e} "
+                          f"> {rtol:g}; the file was not written")
+
+    fp16_model = None
+    if fp16:
+        fp16_model = to_float16(onnx_model)
+        onnx.checker.check_model(fp16_model, full_check=True)
+        depth_16 = run_onnx(fp16_model, image)
+        if not np.isfinite(depth_16).all():
+            raise ExportError("the float16 copy produced non-finite depth; it was not written")
+        report["fp16_vs_fp32"] = relative_error(depth_16, depth_ort)
+        e = report["fp16_vs_fp32"]
+        say(f"float16 copy vs float32: max rel {e['max_rel']:.2e}, mean rel {e['mean_rel']:.2e}")
+
+    save_atomic(onnx_model, output)
+    report["bytes"] = output.stat().st_size
+    say(f"wrote {output} ({report['bytes'] / 2**20:.1f} MiB, {report['nodes']} nodes)")
+    if fp16_model is not None:
+        fp16_path = output.with_name(output.stem + "_fp16.onnx")
+        save_atomic(fp16_model, fp16_path)
+        report["fp16_output"] = str(fp16_path)
+        say(f"wrote {fp16_path}")
+    return report

@@ -1,0 +1,467 @@
+"""Depth from images, a folder of images or a video, with a trained (or converted) DepthNet.
+
+Example::
+
+    python -m borejax.infer --checkpoint runs/nyu --input frames/ --output out/ --batch-size 4 \\
+        --ply --intrinsics frames/cam.txt
+
+Reads: a borejax checkpoint (``borejax.checkpoint.save_variables`` output, a training workdir, or
+``tools/convert_checkpoint.py`` output) and an image (png/jpg), a folder of them, or a video file
+(mp4/avi/mov/mkv/webm/m4v; read with OpenCV).
+
+Writes, per image or video frame ``NAME`` (video frames are ``<video>_<frame index, 6 digits>``),
+into ``--output`` (default: ``<input>_depth`` beside the input):
+
+- ``NAME_depth.npy``: float32 (H, W) depth at the input's size, in the network's units (metres for
+  a model trained with metric supervision; for self-supervised models an unknown scale per scene).
+- ``NAME_depth.png``: 16-bit png, ``round(depth · --png-scale)`` (default 1000: millimetres, so
+  65.535 m at most; larger depths saturate at 65535). Reading back: ``png / 1000`` metres.
+- ``NAME_color.png``: colour-mapped inverse depth (near = bright), 8-bit RGB.
+- with ``--ply``: ``NAME.ply``, a binary point cloud coloured by the image, back-projected with K
+  from ``--intrinsics`` (a 3x3 K at the input resolution) or from ``--fov`` (horizontal field of
+  view in degrees, principal point at the centre).
+
+Images are resized to the network size (``--height`` x ``--width``, multiples of 32) and the depth
+is resized back. All outputs appear at once at the end (written in a hidden staging folder, then
+moved), so a failure leaves nothing half-written.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import functools
+import math
+import os
+import pathlib
+import shutil
+import sys
+import tempfile
+from typing import Any, Iterator, Sequence
+
+import numpy as np
+
+VIDEO_EXTENSIONS = (".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v")
+DEFAULT_HEIGHT, DEFAULT_WIDTH = 256, 320
+PNG_SCALE = 1000.0  # 16-bit depth png counts per metre (millimetres)
+
+__all__ = [
+    "UserError",
+    "load_depthnet",
+    "depth_forward",
+    "make_predictor",
+    "depth_to_png16",
+    "intrinsics_from_fov",
+    "backproject",
+    "write_ply",
+    "iter_frames",
+    "run_inference",
+    "main",
+]
+
+
+class UserError(Exception):
+    """A problem the user can fix (bad flag, missing or unreadable file); printed without a trace."""
+
+
+# ----------------------------------------------------------------------------------------------
+# model
+
+
+def _tree_shapes(tree: Any, prefix: str = "") -> dict[str, tuple[int, ...]]:
+    if isinstance(tree, dict) or hasattr(tree, "items"):
+        out: dict[str, tuple[int, ...]] = {}
+        for k, v in tree.items():
+            out.update(_tree_shapes(v, f"{prefix}/{k}" if prefix else str(k)))
+        return out
+    return {prefix: tuple(np.shape(tree))}
+
+
+@functools.lru_cache(maxsize=8)
+def _expected_shapes(encoder: str) -> dict[str, tuple[int, ...]]:
+    """Variable names → shapes of DepthNet(encoder), traced once (no compilation)."""
+    import jax
+    import jax.numpy as jnp
+
+    from borejax.models import DepthNet
+
+    shapes = jax.eval_shape(DepthNet(encoder=encoder).init, jax.random.PRNGKey(0), jnp.zeros((1, 64, 64, 3), jnp.float32))
+    return _tree_shapes(dict(shapes))
+
+
+def load_depthnet(checkpoint: str | os.PathLike) -> tuple[Any, dict, dict]:
+    """(DepthNet module, variables, metadata) from a checkpoint folder or a training workdir.
+
+    Raises UserError naming the folder when it is missing, not a DepthNet checkpoint, or holds
+    variables whose names / shapes do not fit ``DepthNet(metadata["encoder"])``.
+    """
+    from borejax.checkpoint import load_variables
+    from borejax.models import DepthNet
+
+    try:
+        variables, meta = load_variables(checkpoint)
+    except (FileNotFoundError, ValueError, OSError) as exc:
+        raise UserError(f"--checkpoint {checkpoint}: {exc}") from None
+    except Exception as exc:  # orbax raises assorted types for a corrupt folder
+        raise UserError(f"--checkpoint {checkpoint}: cannot read the checkpoint ({type(exc).__name__}: {exc})") from None
+    if meta.get("model") != "depthnet":
+        raise UserError(f"--checkpoint {checkpoint}: holds a {meta.get('model')!r} model, expected 'depthnet'")
+    encoder = meta.get("encoder", "mpvit_tiny")
+    try:
+        model = DepthNet(encoder=encoder)
+        want = _expected_shapes(encoder)
+    except ValueError as exc:
+        raise UserError(f"--checkpoint {checkpoint}: {exc}") from None
+    got = _tree_shapes(dict(variables))
+    missing = sorted(set(want) - set(got))
+    extra = sorted(set(got) - set(want))
+    wrong = sorted(k for k in set(want) & set(got) if want[k] != got[k])
+    if missing or extra or wrong:
+        detail = []
+        if missing:
+            detail.append(f"missing {missing[0]}" + (f" (+{len(missing) - 1} more)" if len(missing) > 1 else ""))
+        if extra:
+            detail.append(f"unexpected {extra[0]}" + (f" (+{len(extra) - 1} more)" if len(extra) > 1 else ""))
+        if wrong:
+            k = wrong[0]
+            detail.append(f"{k} has shape {got[k]}, expected {want[k]}")
+        raise UserError(f"--checkpoint {checkpoint}: variables do not fit DepthNet(encoder={encoder!r}): "
+                        + "; ".join(detail))
+    return model, variables, meta
+
+
+_FORWARD = None
+
+
+def depth_forward():
+    """The jitted ``f(model, variables, images) -> depth`` shared by infer, evaluate and export.
+
+    ``images`` (B, H, W, 3) float32 RGB in [0, 1], ``depth`` (B, H, W, 1). The model is a static
+    argument (flax modules hash by their fields), the variables a traced one: every caller with
+    the same model and shapes reuses one compilation.
+    """
+    global _FORWARD
+    if _FORWARD is None:
+        import jax
+
+        from borejax.models import normalize_image
+
+        def apply(model, variables, images):
+            return model.apply(variables, normalize_image(images))
+
+        _FORWARD = jax.jit(apply, static_argnums=0)
+    return _FORWARD
+
+
+def make_predictor(model: Any, variables: Any):
+    """``predict(images (B, H, W, 3) float32 in [0, 1]) -> depth (B, H, W) numpy``."""
+    import jax
+
+    params = jax.device_put(variables)
+    forward = depth_forward()
+
+    def predict(images: np.ndarray) -> np.ndarray:
+        return np.asarray(forward(model, params, np.asarray(images, np.float32)))[..., 0]
+
+    return predict
+
+
+# ----------------------------------------------------------------------------------------------
+# outputs
+
+
+def depth_to_png16(depth: np.ndarray, scale: float = PNG_SCALE) -> np.ndarray:
+    """uint16 counts ``round(depth · scale)``, saturated to [0, 65535]; non-finite → 0."""
+    d = np.nan_to_num(np.asarray(depth, np.float64), nan=0.0, posinf=0.0, neginf=0.0)
+    return np.clip(np.round(d * scale), 0, 65535).astype(np.uint16)
+
+
+def intrinsics_from_fov(fov_deg: float, height: int, width: int) -> np.ndarray:
+    """K for a horizontal field of view (degrees), square pixels, principal point at the centre."""
+    if not 0.0 < fov_deg < 180.0:
+        raise UserError(f"--fov {fov_deg}: expected a horizontal field of view in degrees in (0, 180)")
+    f = 0.5 * width / math.tan(math.radians(fov_deg) / 2.0)
+    # Pixel centres at integer coordinates: the image centre is at ((W-1)/2, (H-1)/2).
+    return np.array([[f, 0.0, (width - 1) / 2.0], [0.0, f, (height - 1) / 2.0], [0.0, 0.0, 1.0]])
+
+
+def backproject(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """(H, W) depth → (H, W, 3) camera points: pixel (u, v) ↦ ((u−cx)·z/fx, (v−cy)·z/fy, z),
+    with the skew term of K honoured."""
+    h, w = depth.shape
+    v, u = np.mgrid[0:h, 0:w].astype(np.float64)
+    fx, s, cx, fy, cy = K[0, 0], K[0, 1], K[0, 2], K[1, 1], K[1, 2]
+    y = (v - cy) / fy
+    x = (u - cx - s * y) / fx
+    z = depth.astype(np.float64)
+    return np.stack([x * z, y * z, z], axis=-1)
+
+
+def write_ply(path: pathlib.Path, points: np.ndarray, colors: np.ndarray) -> None:
+    """Binary little-endian PLY of N points (float32 x, y, z) with uchar RGB colours."""
+    pts = points.reshape(-1, 3)
+    col = colors.reshape(-1, 3)
+    keep = np.isfinite(pts).all(axis=1) & (pts[:, 2] > 0)
+    pts, col = pts[keep], col[keep]
+    rec = np.empty(len(pts), dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"),
+                                    ("red", "u1"), ("green", "u1"), ("blue", "u1")])
+    rec["x"], rec["y"], rec["z"] = pts[:, 0], pts[:, 1], pts[:, 2]
+    rec["red"], rec["green"], rec["blue"] = col[:, 0], col[:, 1], col[:, 2]
+    header = ("ply\nformat binary_little_endian 1.0\ncomment written by borejax.infer\n"
+              f"element vertex {len(rec)}\nproperty float x\nproperty float y\nproperty float z\n"
+              "property uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n")
+    with open(path, "wb") as f:
+        f.write(header.encode("ascii"))
+        f.write(rec.tobytes())
+
+
+# ----------------------------------------------------------------------------------------------
+# inputs
+
+
+def _is_video(path: pathlib.Path) -> bool:
+    return path.suffix.lower() in VIDEO_EXTENSIONS
+
+
+def count_frames(path: pathlib.Path) -> int | None:
+    """Number of images (or video frames, as the container reports it; None if unknown)."""
+    from borejax.data import io
+
+    if path.is_dir():
+        return len(io.list_images(path))
+    if _is_video(path):
+        import cv2
+
+        cap = cv2.VideoCapture(str(path))
+        n = int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) if cap.isOpened() else 0
+        cap.release()
+        return n or None
+    return 1
+
+
+def iter_frames(path: str | os.PathLike) -> Iterator[tuple[str, np.ndarray]]:
+    """(name, RGB uint8 image) for an image file, each image of a folder, or each video frame."""
+    import cv2
+
+    from borejax.data import DataError, io
+
+    path = pathlib.Path(path)
+    if not path.exists():
+        raise UserError(f"--input {path}: no such file or folder")
+    try:
+        if path.is_dir():
+            files = io.list_images(path)
+            if not files:
+                raise UserError(f"--input {path}: folder holds no png/jpg images")
+            for f in files:
+                yield f.stem, io.read_image(f)
+        elif _is_video(path):
+            cap = cv2.VideoCapture(str(path))
+            if not cap.isOpened():
+                raise UserError(f"--input {path}: cannot open the video (OpenCV could not decode it)")
+            k = 0
+            try:
+                while True:
+                    ok, bgr = cap.read()
+                    if not ok:
+                        break
+                    yield f"{path.stem}_{k:06d}", np.ascontiguousarray(bgr[:, :, ::-1])
+                    k += 1
+            finally:
+                cap.release()
+            if k == 0:
+                raise UserError(f"--input {path}: the video has no readable frame")
+        elif path.suffix.lower() in io.IMAGE_EXTENSIONS:
+            yield path.stem, io.read_image(path)
+        else:
+            raise UserError(f"--input {path}: expected a png/jpg image, a folder of them or a video "
+                            f"({', '.join(VIDEO_EXTENSIONS)})")
+    except DataError as exc:
+        raise UserError(f"--input: {exc}") from None
+
+
+def _imwrite(path: pathlib.Path, array: np.ndarray) -> None:
+    import cv2
+
+    if not cv2.imwrite(str(path), np.ascontiguousarray(array)):
+        raise UserError(f"cannot write {path}")
+
+
+def _batches(frames: Iterator[tuple[str, np.ndarray]], size: int) -> Iterator[list[tuple[str, np.ndarray]]]:
+    batch: list[tuple[str, np.ndarray]] = []
+    for item in frames:
+        batch.append(item)
+        if len(batch) == size:
+            yield batch
+            batch = []
+    if batch:
+        yield batch
+
+
+# ----------------------------------------------------------------------------------------------
+# driver
+
+
+@contextlib.contextmanager
+def _staging(output: pathlib.Path) -> Iterator[pathlib.Path]:
+    """A hidden folder inside ``output``; its files move into ``output`` only on success."""
+    created = not output.exists()
+    output.mkdir(parents=True, exist_ok=True)
+    stage = pathlib.Path(tempfile.mkdtemp(prefix=".infer-", suffix=".partial", dir=output))
+    ok = False
+    try:
+        yield stage
+        for f in sorted(stage.iterdir()):
+            os.replace(f, output / f.name)
+        ok = True
+    finally:
+        shutil.rmtree(stage, ignore_errors=True)
+        if created and not ok:
+            with contextlib.suppress(OSError):
+                output.rmdir()  # only if empty: a folder this run made and filled with nothing
+
+
+def run_inference(
+    predict,
+    input_path: str | os.PathLike,
+    output: str | os.PathLike,
+    *,
+    height: int,
+    width: int,
+    batch_size: int = 1,
+    ply: bool = False,
+    K: np.ndarray | None = None,
+    fov: float | None = None,
+    png_scale: float = PNG_SCALE,
+    cmap: str = "magma",
+    progress: bool = True,
+) -> list[str]:
+    """Predict depth for every frame of ``input_path`` and write the outputs (see module doc).
+
+    ``predict`` maps (B, height, width, 3) float32 [0, 1] → (B, height, width) depth (e.g.
+    :func:`make_predictor`). Every batch is padded to ``batch_size`` so the model compiles once.
+    Returns the names of the processed frames.
+    """
+    import cv2
+    from tqdm import tqdm
+
+    from borejax import viz
+    from borejax.data import transforms
+
+    output = pathlib.Path(output)
+    names: list[str] = []
+    total = count_frames(pathlib.Path(input_path)) if pathlib.Path(input_path).exists() else None
+    with _staging(output) as stage, tqdm(total=total, unit="img", desc="depth", disable=not progress) as bar:
+        for batch in _batches(iter_frames(input_path), batch_size):
+            net_in = np.zeros((batch_size, height, width, 3), np.float32)
+            for k, (_, img) in enumerate(batch):
+                net_in[k] = transforms.resize(img, height, width).astype(np.float32) / np.float32(255.0)
+            depth_net = predict(net_in)
+            for k, (name, img) in enumerate(batch):
+                h, w = img.shape[:2]
+                depth = cv2.resize(np.ascontiguousarray(depth_net[k], np.float32), (w, h),
+                                   interpolation=cv2.INTER_LINEAR)
+                np.save(stage / f"{name}_depth.npy", depth.astype(np.float32))
+                _imwrite(stage / f"{name}_depth.png", depth_to_png16(depth, png_scale))
+                color_rgb = viz.colorize(depth, cmap=cmap, invert=True)
+                _imwrite(stage / f"{name}_color.png", color_rgb[:, :, ::-1])  # cv2 writes BGR
+                if ply:
+                    K_img = K if K is not None else intrinsics_from_fov(fov, h, w)
+                    write_ply(stage / f"{name}.ply", backproject(depth, K_img), img)
+                names.append(name)
+            bar.update(len(batch))
+    return names
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="python -m borejax.infer",
+        description="Predict depth with a borejax DepthNet for an image, a folder of images or a "
+                    "video. Reads a checkpoint and the input; writes NAME_depth.npy (float32 depth), "
+                    "NAME_depth.png (16-bit, depth x --png-scale), NAME_color.png (colour-mapped "
+                    "inverse depth, RGB) and with --ply NAME.ply (coloured point cloud) per frame.",
+        epilog="example: python -m borejax.infer --checkpoint runs/nyu --input img.jpg --ply --fov 60",
+    )
+    p.add_argument("--checkpoint", required=True, help="borejax checkpoint folder or training workdir")
+    p.add_argument("--input", required=True, help="image (png/jpg), folder of images, or video file")
+    p.add_argument("--output", help="output folder (default: <input>_depth beside the input)")
+    p.add_argument("--height", type=int, help=f"network input height, multiple of 32 (default: checkpoint's, else {DEFAULT_HEIGHT})")
+    p.add_argument("--width", type=int, help=f"network input width, multiple of 32 (default: checkpoint's, else {DEFAULT_WIDTH})")
+    p.add_argument("--batch-size", type=int, default=1, help="images per forward pass (default 1)")
+    p.add_argument("--png-scale", type=float, default=PNG_SCALE,
+                   help="16-bit png counts per depth unit (default 1000: millimetres)")
+    p.add_argument("--cmap", default="magma", help="matplotlib colormap of the colour png (default magma)")
+    p.add_argument("--ply", action="store_true", help="also write a coloured point cloud per frame")
+    cam = p.add_mutually_exclusive_group()
+    cam.add_argument("--intrinsics", help="3x3 K (9 numbers) at the input resolution, for --ply")
+    cam.add_argument("--fov", type=float, help="horizontal field of view in degrees, for --ply")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    return p
+
+
+def _check_size(height: int, width: int) -> None:
+    for flag, v in (("--height", height), ("--width", width)):
+        if v <= 0 or v % 32:
+            raise UserError(f"{flag} {v}: the network needs a positive multiple of 32 (e.g. "
+                            f"{max(32, round(v / 32) * 32)})")
+
+
+def _check_output_dir(output: pathlib.Path) -> None:
+    if output.exists() and not output.is_dir():
+        raise UserError(f"--output {output}: exists and is not a folder")
+    parent = output.absolute()
+    while not parent.exists():
+        parent = parent.parent
+    if not parent.is_dir():
+        raise UserError(f"--output {output}: cannot create it, {parent} is a file, not a folder")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise UserError(f"--output {output}: {parent} is not writable")
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        from borejax.data import DataError, io
+
+        if args.batch_size < 1:
+            raise UserError(f"--batch-size {args.batch_size}: must be at least 1")
+        if args.png_scale <= 0:
+            raise UserError(f"--png-scale {args.png_scale}: must be positive")
+        K = None
+        if args.ply and args.intrinsics is None and args.fov is None:
+            raise UserError("--ply needs the camera: give --intrinsics cam.txt or --fov DEGREES")
+        if args.intrinsics is not None:
+            try:
+                K = io.read_intrinsics(args.intrinsics)
+            except DataError as exc:
+                raise UserError(f"--intrinsics: {exc}") from None
+        if args.fov is not None:
+            intrinsics_from_fov(args.fov, 2, 2)  # validates the value before any work
+        from borejax import viz
+
+        try:
+            viz.colorize(np.ones((1, 1), np.float32), cmap=args.cmap)  # an unknown --cmap fails now
+        except ValueError as exc:
+            raise UserError(f"--cmap: {exc}") from None
+        inp = pathlib.Path(args.input)
+        if not inp.exists():
+            raise UserError(f"--input {inp}: no such file or folder")
+        output = pathlib.Path(args.output) if args.output else inp.with_name(inp.stem + "_depth")
+        _check_output_dir(output)
+        model, variables, meta = load_depthnet(args.checkpoint)
+        height = args.height or int(meta.get("height", DEFAULT_HEIGHT))
+        width = args.width or int(meta.get("width", DEFAULT_WIDTH))
+        _check_size(height, width)
+        predict = make_predictor(model, variables)
+        names = run_inference(predict, inp, output, height=height, width=width, batch_size=args.batch_size,
+                              ply=args.ply, K=K, fov=args.fov, png_scale=args.png_scale, cmap=args.cmap,
+                              progress=not args.no_progress)
+    except UserError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    print(f"wrote depth for {len(names)} frame(s) to {output}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,557 @@
+"""BoRe-Depth training: semantic teacher, stage 1 (view + geometry + boundary), stage 2 (+ semantic).
+
+Examples::
+
+    python -m borejax.train                                   # synthetic default, all stages
+    python -m borejax.train --config configs/smoke.py --workdir /tmp/smoke
+    python -m borejax.train --config configs/nyu.py --workdir runs/nyu \
+        --config.data.root=/data/nyu_sc --config.stage=stage1
+
+Reads the dataset named by the config (the built-in synthetic one is generated on first use);
+writes into the workdir: `<stage>/checkpoints` (orbax, latest, for exact resume),
+`<stage>/best` (best-by-validation-AbsRel weights, `borejax.checkpoint` format),
+`export/depthnet` and `export/posenet` (the final best weights, for infer / evaluate / export),
+`metrics.jsonl`, TensorBoard events under `tb/`, and `curves.png`. Running again with the same
+workdir resumes where it stopped, with the same next batch; a finished run exits at once.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import pathlib
+import sys
+import time
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import ml_collections
+import numpy as np
+import optax
+import orbax.checkpoint as ocp
+from jax.sharding import NamedSharding, PartitionSpec as P
+from tqdm import tqdm
+
+from borejax import checkpoint as bj_checkpoint
+from borejax import losses, metrics, steps
+from borejax.models import DepthNet, PoseNet, SegNet
+
+PyTree = Any
+REPO_ROOT = pathlib.Path(__file__).resolve().parents[1]
+DEFAULT_CONFIG = REPO_ROOT / "configs" / "default.py"
+STAGES = ("teacher", "stage1", "stage2")
+
+
+class TrainingError(RuntimeError):
+    """A failure the user must act on (non-finite loss, bad config)."""
+
+
+# --------------------------------------------------------------------------------------------
+# setup
+
+def enable_compilation_cache(path: str | os.PathLike | None = None) -> pathlib.Path:
+    """Persistent XLA cache: a resumed or repeated run skips most of the compile time."""
+    cache = pathlib.Path(path or os.environ.get("BOREJAX_JAX_CACHE",
+                                                pathlib.Path.home() / ".cache" / "borejax" / "jax"))
+    cache.mkdir(parents=True, exist_ok=True)
+    jax.config.update("jax_compilation_cache_dir", str(cache))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+    return cache
+
+
+def maybe_initialize_distributed() -> None:
+    """Multi-host: each process is started by the user with BOREJAX_COORDINATOR (host:port),
+    BOREJAX_NUM_PROCESSES and BOREJAX_PROCESS_ID set; one process needs nothing."""
+    coord = os.environ.get("BOREJAX_COORDINATOR")
+    if not coord:
+        return
+    if jax.default_backend() == "cpu" or os.environ.get("JAX_PLATFORMS", "") == "cpu":
+        jax.config.update("jax_cpu_collectives_implementation", "gloo")
+    jax.distributed.initialize(coordinator_address=coord,
+                               num_processes=int(os.environ["BOREJAX_NUM_PROCESSES"]),
+                               process_id=int(os.environ["BOREJAX_PROCESS_ID"]))
+
+
+def to_host(tree: PyTree) -> PyTree:
+    """Replicated global arrays -> numpy; works with several processes, where a replicated
+    array is not fully addressable and `jax.device_get` refuses it."""
+    def one(x):
+        if isinstance(x, jax.Array) and not x.is_fully_addressable:
+            return np.asarray(x.addressable_data(0))
+        return np.asarray(x)
+    return jax.tree_util.tree_map(one, tree)
+
+
+def make_mesh(devices=None) -> jax.sharding.Mesh:
+    devices = np.asarray(devices if devices is not None else jax.devices())
+    return jax.sharding.Mesh(devices, ("data",))
+
+
+def loss_weights(config: ml_collections.ConfigDict, stage: str) -> losses.LossWeights:
+    kw = dict(config.loss)
+    if stage != "stage2":
+        kw["semantic"] = 0.0
+    return losses.LossWeights.from_mapping(kw)
+
+
+def dataset_root(config: ml_collections.ConfigDict) -> pathlib.Path:
+    if config.data.kind == "synthetic":
+        import hashlib
+
+        from borejax.data import synthetic
+        synth = synthetic.SyntheticConfig(**dict(config.data.synthetic))
+        root = pathlib.Path(config.data.root).expanduser() if config.data.root else synthetic.default_cache_dir()
+        if synth != synthetic.SyntheticConfig():
+            # Non-default sizes (e.g. the smoke config) live beside the default set, never over it.
+            root = root.with_name(f"{root.name}-{hashlib.sha1(synth.to_json().encode()).hexdigest()[:10]}")
+        return synthetic.ensure_default_dataset(root, config=synth)
+    if config.data.kind == "folder":
+        if not config.data.root:
+            raise TrainingError("config.data.root is empty: set --config.data.root=/path/to/sc_depth_layout")
+        root = pathlib.Path(config.data.root).expanduser()
+        if not root.is_dir():
+            raise TrainingError(f"config.data.root={root} is not a directory")
+        return root
+    raise TrainingError(f"config.data.kind={config.data.kind!r}: expected 'synthetic' or 'folder'")
+
+
+# --------------------------------------------------------------------------------------------
+# the jitted step, sharded over ("data",)
+
+class ShardedStep:
+    """Jits a step once with donated state, replicated params and a batch split over devices."""
+
+    def __init__(self, step_fn, mesh: jax.sharding.Mesh):
+        self.mesh = mesh
+        self.replicated = NamedSharding(mesh, P())
+        self.data = NamedSharding(mesh, P("data"))
+        self._fn = jax.jit(step_fn, in_shardings=(self.replicated, self.data, self.replicated, self.replicated),
+                           out_shardings=(self.replicated, self.replicated), donate_argnums=(0,))
+
+    def put_batch(self, local_batch: dict) -> dict:
+        """Per-process numpy batch -> global arrays sharded on the batch axis."""
+        return {k: jax.make_array_from_process_local_data(self.data, np.asarray(v))
+                for k, v in local_batch.items() if isinstance(v, np.ndarray)}
+
+    def put_replicated(self, tree: PyTree) -> PyTree:
+        return jax.device_put(tree, self.replicated)
+
+    def __call__(self, state, batch, rng, teacher_vars):
+        return self._fn(state, batch, rng, teacher_vars)
+
+    def cache_size(self) -> int:
+        return self._fn._cache_size()
+
+
+# --------------------------------------------------------------------------------------------
+# variables
+
+def init_depth_pose(config, rng: jax.Array, height: int, width: int):
+    depth_net, pose_net = DepthNet(encoder=config.model.encoder), PoseNet()
+    x = jnp.zeros((1, height, width, 3), jnp.float32)
+    k1, k2 = jax.random.split(rng)
+    dv = depth_net.init(k1, x, train=False)
+    pv = pose_net.init(k2, x, x, train=False)
+    if config.model.init_depth:
+        dv = _load_matching(config.model.init_depth, dv, "depthnet")
+    if config.model.init_pose:
+        pv = _load_matching(config.model.init_pose, pv, "posenet")
+    params = {"depth": dv["params"], "pose": pv["params"]}
+    stats = {"depth": dv.get("batch_stats", {}), "pose": pv.get("batch_stats", {})}
+    return depth_net, pose_net, params, stats
+
+
+def _load_matching(path: str, fresh: PyTree, what: str) -> PyTree:
+    """Loads converted weights and checks they fit the freshly initialised tree."""
+    loaded, meta = bj_checkpoint.load_variables(path)
+    want = jax.tree_util.tree_structure(fresh)
+    if jax.tree_util.tree_structure(loaded) != want:
+        raise TrainingError(f"{path}: variables do not match a {what} of this config "
+                            f"(metadata {meta}); convert with tools/convert_checkpoint.py --model {what}")
+    for a, b in zip(jax.tree_util.tree_leaves(loaded), jax.tree_util.tree_leaves(fresh)):
+        if np.shape(a) != np.shape(b):
+            raise TrainingError(f"{path}: a {what} array has shape {np.shape(a)}, expected {np.shape(b)}")
+    return jax.tree_util.tree_map(jnp.asarray, loaded)
+
+
+def make_optimizer(lr: float, config) -> optax.GradientTransformation:
+    return optax.adam(lr, b1=config.optim.b1, b2=config.optim.b2)
+
+
+# --------------------------------------------------------------------------------------------
+# logging
+
+class Logger:
+    """metrics.jsonl + TensorBoard, written by process 0 only."""
+
+    def __init__(self, workdir: pathlib.Path):
+        self.active = jax.process_index() == 0
+        self.path = workdir / "metrics.jsonl"
+        self._tb = None
+        if self.active:
+            from tensorboardX import SummaryWriter
+            self._tb = SummaryWriter(str(workdir / "tb"))
+
+    def scalars(self, stage: str, step: int, values: dict, kind: str = "train") -> None:
+        if not self.active:
+            return
+        record = {"stage": stage, "kind": kind, "step": int(step), "time": time.time(),
+                  **{k: float(v) for k, v in values.items()}}
+        with open(self.path, "a") as f:
+            f.write(json.dumps(record) + "\n")
+        for k, v in values.items():
+            self._tb.add_scalar(f"{stage}/{kind}/{k}", float(v), int(step))
+
+    def images(self, stage: str, step: int, depths: np.ndarray) -> None:
+        if not self.active:
+            return
+        from borejax.viz import colorize
+        for i, d in enumerate(depths):
+            self._tb.add_image(f"{stage}/val_depth/{i}", colorize(d, invert=True), int(step), dataformats="HWC")
+
+    def close(self) -> None:
+        if self._tb is not None:
+            self._tb.close()
+
+
+def plot_curves(workdir: pathlib.Path) -> pathlib.Path | None:
+    """Learning curves (train loss, validation AbsRel) of every stage as a PNG."""
+    path = workdir / "metrics.jsonl"
+    if not path.exists():
+        return None
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    records = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    for stage in STAGES:
+        tr = [r for r in records if r["stage"] == stage and r["kind"] == "train"]
+        va = [r for r in records if r["stage"] == stage and r["kind"] == "val" and "abs_rel" in r]
+        if tr:
+            axes[0].plot([r["step"] for r in tr], [r["loss"] for r in tr], label=stage)
+        if va:
+            axes[1].plot([r["step"] for r in va], [r["abs_rel"] for r in va], "o-", label=stage)
+    axes[0].set(title="training loss", xlabel="step", yscale="log")
+    axes[1].set(title="validation AbsRel", xlabel="step")
+    for ax in axes:
+        ax.grid(alpha=0.3)
+        if ax.lines:
+            ax.legend()
+    fig.tight_layout()
+    out = workdir / "curves.png"
+    tmp = out.with_suffix(".tmp.png")
+    fig.savefig(tmp, dpi=100)
+    plt.close(fig)
+    os.replace(tmp, out)
+    return out
+
+
+# --------------------------------------------------------------------------------------------
+# validation
+
+def validate(predict, variables: PyTree, root: pathlib.Path, config) -> tuple[dict, np.ndarray]:
+    """Depth metrics (median-scaled) and DBE on the validation scenes; returns (means, depths)."""
+    from borejax.data import pipeline
+
+    sums: dict[str, float] = {}
+    count = 0
+    dbe_acc, dbe_comp = [], []
+    shown = []
+    batches = pipeline.eval_batches(root, "val", height=config.data.height, width=config.data.width,
+                                    batch_size=config.data.val_batch_size)
+    for i, batch in enumerate(batches):
+        if config.data.val_max_batches and i >= config.data.val_max_batches:
+            break
+        n = len(batch["img"])
+        # Pad a short last batch so the jitted forward keeps one shape (one compile).
+        img = np.concatenate([batch["img"], np.repeat(batch["img"][-1:], config.data.val_batch_size - n, 0)])
+        pred = np.asarray(predict(variables, jnp.asarray(img)))[:n]
+        gt = np.asarray(batch["depth"], np.float32)
+        errs = metrics.depth_errors(gt, pred, config.data.val_protocol)
+        for k, v in errs.items():
+            sums[k] = sums.get(k, 0.0) + float(v) * n
+        count += n
+        for j in range(n):
+            edges = batch["edges"][j] if "edges" in batch else metrics.edges_from_depth(gt[j])
+            pred_full = metrics.resize_bilinear(pred[j:j + 1, ..., 0], *gt.shape[1:])[0]
+            acc, comp = metrics.depth_boundary_error(edges, pred_full)
+            if np.isfinite(acc):
+                dbe_acc.append(acc)
+                dbe_comp.append(comp)
+        if len(shown) < config.data.num_val_images:
+            shown.extend(pred[: config.data.num_val_images - len(shown), ..., 0])
+    if count == 0:
+        raise TrainingError(f"{root}: the validation split has no images (check val.txt)")
+    means = {k: v / count for k, v in sums.items()}
+    means["dbe_acc"] = float(np.mean(dbe_acc)) if dbe_acc else float("nan")
+    means["dbe_comp"] = float(np.mean(dbe_comp)) if dbe_comp else float("nan")
+    return means, np.stack(shown) if shown else np.zeros((0, 1, 1), np.float32)
+
+
+def format_row(stage: str, epoch: int, values: dict) -> str:
+    keys = ["abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3", "dbe_acc", "dbe_comp"]
+    head = " ".join(f"{k:>9}" for k in keys)
+    vals = " ".join(f"{values.get(k, float('nan')):9.4f}" for k in keys)
+    return f"[{stage} epoch {epoch}] validation\n  {head}\n  {vals}"
+
+
+# --------------------------------------------------------------------------------------------
+# one stage
+
+def _write_json_atomic(path: pathlib.Path, obj: dict) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(obj, indent=2))
+    os.replace(tmp, path)
+
+
+def run_stage(stage: str, config, workdir: pathlib.Path, root: pathlib.Path, mesh, logger: Logger,
+              init: dict) -> dict:
+    """Trains one stage to its end (resuming from its latest checkpoint) and returns its summary.
+
+    `init` carries what the stage starts from: for stage 2 the best stage-1 variables and the
+    teacher variables.
+    """
+    from borejax.data import pipeline
+
+    stage_dir = workdir / stage
+    done_file = stage_dir / "done.json"
+    if done_file.exists():
+        summary = json.loads(done_file.read_text())
+        print(f"[{stage}] already finished (best {summary.get('best_metric')}); skipping", flush=True)
+        return summary
+    stage_dir.mkdir(parents=True, exist_ok=True)
+    scfg = config[stage]
+    height, width = config.data.height, config.data.width
+    n_proc, pid = jax.process_count(), jax.process_index()
+    if config.batch_size % (mesh.size) != 0:
+        raise TrainingError(f"config.batch_size={config.batch_size} is not divisible by the {mesh.size} devices")
+    loader = pipeline.TrainLoader(
+        root, height=height, width=width, batch_size=config.batch_size, seed=config.seed,
+        frame_k=config.data.frame_k, num_refs=config.data.num_refs, pseudo_dir=config.data.pseudo_dir,
+        with_labels=(stage == "teacher"), augment=config.data.augment, num_workers=config.data.num_workers,
+        shard_index=pid, shard_count=n_proc)
+    steps_per_epoch = scfg.steps_per_epoch or loader.steps_per_epoch
+    total_steps = scfg.epochs * steps_per_epoch
+    rng = jax.random.fold_in(jax.random.PRNGKey(config.seed), STAGES.index(stage))
+    tx = make_optimizer(scfg.lr, config)
+
+    teacher_vars = None
+    if stage == "teacher":
+        seg_net = SegNet(num_classes=config.model.num_classes, encoder=config.model.teacher_encoder)
+        v = seg_net.init(rng, jnp.zeros((1, height, width, 3)), train=False)
+        state = steps.TrainState.create(v["params"], v.get("batch_stats", {}), tx)
+        step_fn = steps.make_teacher_step(seg_net)
+        predict = None
+    else:
+        depth_net, pose_net, params, stats = init_depth_pose(config, rng, height, width)
+        if stage == "stage2":
+            params, stats = init["depth_pose_params"], init["depth_pose_stats"]
+            teacher_vars = init["teacher_vars"]
+        state = steps.TrainState.create(params, stats, tx)
+        teacher = SegNet(num_classes=config.model.num_classes, encoder=config.model.teacher_encoder) \
+            if stage == "stage2" else None
+        step_fn = steps.make_depth_step(depth_net, pose_net, loss_weights(config, stage), teacher)
+        predict = jax.jit(steps.make_predict_depth(depth_net))
+
+    sharded = ShardedStep(step_fn, mesh)
+    mngr = ocp.CheckpointManager(
+        (stage_dir / "checkpoints").resolve(),
+        options=ocp.CheckpointManagerOptions(max_to_keep=1, create=True))
+    meta = {"epoch": 0, "best_metric": None, "best_epoch": None}
+    start = 0
+    if mngr.latest_step() is not None:
+        start = mngr.latest_step()
+        restored = mngr.restore(start, args=ocp.args.Composite(
+            state=ocp.args.StandardRestore(_abstract(state)), meta=ocp.args.JsonRestore()))
+        state = state.replace(**{k: getattr(restored.state, k) for k in
+                                 ("step", "params", "batch_stats", "opt_state")})
+        meta = dict(restored.meta)
+        print(f"[{stage}] resumed from step {start} of {total_steps} ({stage_dir / 'checkpoints'})", flush=True)
+    state = sharded.put_replicated(state)
+    if teacher_vars is not None:
+        teacher_vars = sharded.put_replicated(teacher_vars)
+
+    def save(step: int) -> None:
+        mngr.save(step, args=ocp.args.Composite(state=ocp.args.StandardSave(state),
+                                                meta=ocp.args.JsonSave(meta)), force=True)
+        mngr.wait_until_finished()
+
+    bar = tqdm(total=total_steps, initial=start, desc=stage, disable=pid != 0, dynamic_ncols=True,
+               file=sys.stdout)
+    t0 = time.time()
+    batches = loader.iterate(start)
+    try:
+        for step in range(start, total_steps):
+            batch = sharded.put_batch(next(batches))
+            state, m = sharded(state, batch, jax.random.fold_in(rng, step), teacher_vars)
+            m = {k: float(v) for k, v in to_host(m).items()}
+            if not (math.isfinite(m["loss"]) and math.isfinite(m["grad_norm"])):
+                raise TrainingError(
+                    f"[{stage}] non-finite loss or gradient at step {step} ({m}); stopped. The last good "
+                    f"checkpoint is kept in {stage_dir / 'checkpoints'} (step {mngr.latest_step()}).")
+            bar.update(1)
+            bar.set_postfix(loss=f"{m['loss']:.4f}")
+            if step % config.log_every == 0 or step == total_steps - 1:
+                logger.scalars(stage, step, m)
+            epoch_end = (step + 1) % steps_per_epoch == 0
+            if epoch_end:
+                meta["epoch"] = (step + 1) // steps_per_epoch
+                if predict is not None and pid == 0:
+                    # Validation runs on process 0 from host copies, outside the sharded mesh.
+                    variables = to_host({"params": state.params["depth"], "batch_stats": state.batch_stats["depth"]})
+                    val, shown = validate(predict, variables, root, config)
+                    logger.scalars(stage, step, val, kind="val")
+                    logger.images(stage, step, shown)
+                    tqdm.write(format_row(stage, meta["epoch"], val), file=sys.stdout)
+                    if meta["best_metric"] is None or val["abs_rel"] < meta["best_metric"]:
+                        meta["best_metric"], meta["best_epoch"] = float(val["abs_rel"]), meta["epoch"]
+                        meta["best_val"] = val
+                        _save_best(stage_dir, state, config, stage)
+            if epoch_end or (step + 1) % config.checkpoint_every == 0:
+                save(step + 1)
+    finally:
+        bar.close()
+        if hasattr(batches, "close"):
+            batches.close()
+    if stage == "teacher" or meta["best_metric"] is None:
+        _save_best(stage_dir, state, config, stage)
+    elapsed = time.time() - t0
+    summary = {"stage": stage, "steps": total_steps, "best_metric": meta["best_metric"],
+               "best_epoch": meta["best_epoch"], "best_val": meta.get("best_val"),
+               "seconds_this_run": elapsed, "compiles": sharded.cache_size()}
+    mngr.close()
+    if pid == 0:
+        _write_json_atomic(done_file, summary)
+    return summary
+
+
+def _abstract(tree: PyTree) -> PyTree:
+    return jax.tree_util.tree_map(ocp.utils.to_shape_dtype_struct, tree)
+
+
+def _save_best(stage_dir: pathlib.Path, state, config, stage: str) -> None:
+    if jax.process_index() != 0:
+        return
+    host = to_host({"params": state.params, "batch_stats": state.batch_stats})
+    if stage == "teacher":
+        bj_checkpoint.save_variables(stage_dir / "best", host,
+                                     {"model": "segnet", "encoder": config.model.teacher_encoder,
+                                      "num_classes": config.model.num_classes})
+        return
+    for name, key in (("depthnet", "depth"), ("posenet", "pose")):
+        meta = {"model": name, "height": config.data.height, "width": config.data.width, "stage": stage}
+        if name == "depthnet":
+            meta["encoder"] = config.model.encoder
+        bj_checkpoint.save_variables(stage_dir / "best" / name,
+                                     {"params": host["params"][key], "batch_stats": host["batch_stats"][key]},
+                                     meta)
+
+
+def _load_best_depth_pose(stage_dir: pathlib.Path):
+    dv, _ = bj_checkpoint.load_variables(stage_dir / "best" / "depthnet")
+    pv, _ = bj_checkpoint.load_variables(stage_dir / "best" / "posenet")
+    params = {"depth": dv["params"], "pose": pv["params"]}
+    stats = {"depth": dv.get("batch_stats", {}), "pose": pv.get("batch_stats", {})}
+    return params, stats
+
+
+# --------------------------------------------------------------------------------------------
+# entry points
+
+def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.PathLike) -> dict:
+    """Runs the configured stages in `workdir` (resuming) and returns a summary per stage."""
+    workdir = pathlib.Path(workdir).expanduser().resolve()
+    workdir.mkdir(parents=True, exist_ok=True)
+    stages = STAGES if config.stage == "all" else (config.stage,)
+    for s in stages:
+        if s not in STAGES:
+            raise TrainingError(f"--config.stage={config.stage!r}: expected 'all' or one of {STAGES}")
+    if jax.process_index() == 0:
+        (workdir / "config.json").write_text(config.to_json_best_effort(indent=2))
+    root = dataset_root(config)
+    print(f"dataset: {root}", flush=True)
+    mesh = make_mesh()
+    logger = Logger(workdir)
+    results: dict[str, dict] = {}
+    try:
+        init: dict = {}
+        for s in stages:
+            if s == "stage2" and not (workdir / s / "done.json").exists():
+                init["depth_pose_params"], init["depth_pose_stats"] = _stage2_start(config, workdir)
+                init["teacher_vars"] = _teacher_vars(config, workdir)
+            results[s] = run_stage(s, config, workdir, root, mesh, logger, init)
+    finally:
+        logger.close()
+    last_depth = next((s for s in ("stage2", "stage1") if s in results), None)
+    if last_depth and jax.process_index() == 0:
+        _export_final(workdir / last_depth / "best", workdir / "export")
+        plot_curves(workdir)
+    return results
+
+
+def _stage2_start(config, workdir: pathlib.Path):
+    best = workdir / "stage1" / "best"
+    if not (best / "depthnet").exists():
+        if config.model.init_depth and config.model.init_pose:
+            d, _ = bj_checkpoint.load_variables(config.model.init_depth)
+            p, _ = bj_checkpoint.load_variables(config.model.init_pose)
+            return ({"depth": d["params"], "pose": p["params"]},
+                    {"depth": d.get("batch_stats", {}), "pose": p.get("batch_stats", {})})
+        raise TrainingError(f"stage2 starts from the best stage-1 weights, but {best} does not exist: run "
+                            f"--config.stage=stage1 first (same workdir) or set model.init_depth/init_pose")
+    return _load_best_depth_pose(workdir / "stage1")
+
+
+def _teacher_vars(config, workdir: pathlib.Path) -> PyTree:
+    path = config.model.teacher_checkpoint or (workdir / "teacher" / "best")
+    if not pathlib.Path(path).exists():
+        raise TrainingError(f"stage2 needs the semantic teacher, but {path} does not exist: run "
+                            f"--config.stage=teacher first or set model.teacher_checkpoint")
+    v, _ = bj_checkpoint.load_variables(path)
+    return v
+
+
+def _export_final(best: pathlib.Path, export: pathlib.Path) -> None:
+    """Copies the final best weights to workdir/export for infer / evaluate / export_onnx."""
+    import shutil
+    tmp = export.with_name(export.name + ".tmp")
+    shutil.rmtree(tmp, ignore_errors=True)
+    shutil.copytree(best, tmp)
+    shutil.rmtree(export, ignore_errors=True)
+    os.replace(tmp, export)
+
+
+def main(argv=None) -> int:
+    from absl import app, flags
+    from ml_collections import config_flags
+
+    flags_ = flags.FlagValues()
+    config_flags.DEFINE_config_file("config", str(DEFAULT_CONFIG), "Training config file (configs/*.py).",
+                                    flag_values=flags_, lock_config=True)
+    flags.DEFINE_string("workdir", "runs/default", "Where checkpoints, logs and exports go.", flag_values=flags_)
+    argv = sys.argv if argv is None else [sys.argv[0]] + list(argv)
+    if any(a in ("-h", "--help", "--helpfull") for a in argv[1:]):
+        print(__doc__)
+        print(flags_.main_module_help() if hasattr(flags_, "main_module_help") else "")
+        print(f"  --config: config file (default {DEFAULT_CONFIG}); override fields with --config.FIELD=VALUE")
+        print("  --workdir: output directory (default runs/default)")
+        return 0
+    flags_(argv)
+    enable_compilation_cache()
+    maybe_initialize_distributed()
+    try:
+        results = train_and_evaluate(flags_.config, flags_.workdir)
+    except (TrainingError, ValueError, FileNotFoundError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    for stage, r in results.items():
+        print(f"{stage}: best {r.get('best_metric')} (epoch {r.get('best_epoch')})")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

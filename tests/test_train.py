@@ -1,0 +1,210 @@
+"""Training: the real entry point end to end (smoke config), resume after kill -9, one compile,
+non-finite stop, data parallel over 4 CPU devices and over two processes."""
+
+from __future__ import annotations
+
+import json
+import os
+import pathlib
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+
+import numpy as np
+import pytest
+
+REPO = pathlib.Path(__file__).resolve().parents[1]
+SMOKE = str(REPO / "configs" / "smoke.py")
+
+
+def _env(tmp_cache: pathlib.Path, data_dir: pathlib.Path) -> dict:
+    env = dict(os.environ)
+    env["BOREJAX_JAX_CACHE"] = str(tmp_cache)
+    env["BOREJAX_DATA"] = str(data_dir)
+    env["PYTHONPATH"] = str(REPO) + os.pathsep + env.get("PYTHONPATH", "")
+    env.pop("XLA_FLAGS", None)
+    return env
+
+
+@pytest.fixture(scope="module")
+def shared(tmp_path_factory):
+    """One synthetic dataset and one compilation cache for every run in this module."""
+    base = tmp_path_factory.mktemp("train")
+    cache, data = base / "jax_cache", base / "data"
+    os.environ["BOREJAX_JAX_CACHE"] = str(cache)
+    os.environ["BOREJAX_DATA"] = str(data)
+    return {"base": base, "cache": cache, "data": data}
+
+
+@pytest.fixture(scope="module")
+def smoke_run(shared):
+    """The real CLI, in-process, on configs/smoke.py: all three stages."""
+    from borejax import train
+
+    workdir = shared["base"] / "smoke"
+    t0 = time.time()
+    rc = train.main(["--config", SMOKE, "--workdir", str(workdir)])
+    return {"rc": rc, "workdir": workdir, "seconds": time.time() - t0}
+
+
+def _final_params(workdir: pathlib.Path) -> list[np.ndarray]:
+    from borejax import checkpoint
+
+    import jax
+    v, _ = checkpoint.load_variables(workdir / "export" / "depthnet")
+    p, _ = checkpoint.load_variables(workdir / "export" / "posenet")
+    return [np.asarray(x) for x in jax.tree_util.tree_leaves((v, p))]
+
+
+def test_smoke_trains_all_stages_and_writes_outputs(smoke_run):
+    assert smoke_run["rc"] == 0
+    wd = smoke_run["workdir"]
+    for stage in ("teacher", "stage1", "stage2"):
+        done = json.loads((wd / stage / "done.json").read_text())
+        assert done["steps"] > 0
+        # One compile of the train step for the whole stage.
+        assert done["compiles"] == 1, done
+    s1 = json.loads((wd / "stage1" / "done.json").read_text())
+    assert np.isfinite(s1["best_metric"]) and 0 < s1["best_metric"] < 10
+    assert {"abs_rel", "a1", "dbe_acc", "dbe_comp"} <= set(s1["best_val"])
+    records = [json.loads(x) for x in (wd / "metrics.jsonl").read_text().splitlines()]
+    assert {r["stage"] for r in records} == {"teacher", "stage1", "stage2"}
+    assert any(r["kind"] == "val" and "abs_rel" in r for r in records)
+    assert all(np.isfinite(r["loss"]) for r in records if r["kind"] == "train")
+    stage2 = [r for r in records if r["stage"] == "stage2" and r["kind"] == "train"]
+    assert stage2 and all(r["semantic"] > 0 for r in stage2)  # L_sem is active in stage 2 only
+    stage1 = [r for r in records if r["stage"] == "stage1" and r["kind"] == "train"]
+    assert all(r["semantic"] == 0 for r in stage1)
+    assert list((wd / "tb").glob("events.out.tfevents.*"))
+    assert (wd / "curves.png").stat().st_size > 1000
+    assert (wd / "export" / "depthnet").is_dir() and (wd / "export" / "posenet").is_dir()
+
+
+def test_finished_run_started_again_exits_without_training(smoke_run, capsys):
+    from borejax import train
+
+    before = _final_params(smoke_run["workdir"])
+    t0 = time.time()
+    rc = train.main(["--config", SMOKE, "--workdir", str(smoke_run["workdir"])])
+    elapsed = time.time() - t0
+    out = capsys.readouterr().out
+    assert rc == 0
+    assert out.count("already finished") == 3
+    assert elapsed < max(20.0, 0.25 * smoke_run["seconds"])
+    for a, b in zip(before, _final_params(smoke_run["workdir"])):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_kill9_then_resume_matches_uninterrupted(smoke_run, shared, tmp_path):
+    """Kill the real CLI with SIGKILL once stage 1 has checkpointed, resume, compare to the
+    uninterrupted in-process run."""
+    workdir = tmp_path / "killed"
+    cmd = [sys.executable, "-m", "borejax.train", "--config", SMOKE, "--workdir", str(workdir)]
+    env = _env(shared["cache"], shared["data"])
+    proc = subprocess.Popen(cmd, cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    ckpt = workdir / "stage1" / "checkpoints"
+    deadline = time.time() + 300
+    try:
+        while time.time() < deadline and proc.poll() is None:
+            if ckpt.is_dir() and any(p.name.isdigit() for p in ckpt.iterdir()):
+                break
+            time.sleep(0.05)
+        assert proc.poll() is None, "the run ended before it could be killed: " + proc.stderr.read().decode()[-2000:]
+        os.kill(proc.pid, signal.SIGKILL)
+    finally:
+        proc.wait(timeout=60)
+    assert not (workdir / "stage1" / "done.json").exists()
+    res = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0, res.stderr[-3000:]
+    assert "resumed from step" in res.stdout
+    for a, b in zip(_final_params(smoke_run["workdir"]), _final_params(workdir)):
+        np.testing.assert_allclose(b, a, rtol=0, atol=1e-6)
+
+
+def test_non_finite_loss_stops_and_keeps_last_checkpoint(shared, tmp_path, capsys):
+    from borejax import train
+
+    workdir = tmp_path / "nan"
+    # A huge learning rate blows the weights up within a couple of Adam steps.
+    rc = train.main(["--config", SMOKE, "--workdir", str(workdir), "--config.stage=stage1",
+                     "--config.stage1.lr=1e30", "--config.stage1.epochs=4"])
+    err = capsys.readouterr().err
+    assert rc != 0
+    assert "non-finite" in err and "stage1" in err
+    assert not (workdir / "stage1" / "done.json").exists()
+
+
+WORKER = textwrap.dedent(
+    """
+    import os, sys, json
+    import numpy as np
+    import jax
+    sys.path.insert(0, {repo!r})
+    from borejax import train
+    from tests.train_step_case import build_case, run_one_step
+    mode = sys.argv[1]
+    if mode == "dist":
+        train.maybe_initialize_distributed()
+    case = build_case()
+    out = {{}}
+    if mode == "devices":
+        out["one"] = run_one_step(case, jax.devices()[:1])
+        out["all"] = run_one_step(case, jax.devices())
+        out["n"] = jax.device_count()
+    else:
+        out["all"] = run_one_step(case, jax.devices(), shard=(jax.process_index(), jax.process_count()))
+        out["n"] = jax.device_count()
+    print("RESULT " + json.dumps(out))
+    """
+)
+
+
+def _result(stdout: str) -> dict:
+    line = [x for x in stdout.splitlines() if x.startswith("RESULT ")]
+    assert line, stdout[-3000:]
+    return json.loads(line[-1][len("RESULT "):])
+
+
+def test_four_cpu_devices_equal_one_device(shared, tmp_path):
+    script = tmp_path / "worker.py"
+    script.write_text(WORKER.format(repo=str(REPO)))
+    env = _env(shared["cache"], shared["data"])
+    env["XLA_FLAGS"] = "--xla_force_host_platform_device_count=4"
+    res = subprocess.run([sys.executable, str(script), "devices"], cwd=REPO, env=env, capture_output=True,
+                         text=True, timeout=600)
+    assert res.returncode == 0, res.stderr[-3000:]
+    out = _result(res.stdout)
+    assert out["n"] == 4
+    one, four = np.asarray(out["one"]), np.asarray(out["all"])
+    np.testing.assert_allclose(four, one, rtol=1e-5, atol=1e-6)
+
+
+def test_two_processes_with_jax_distributed_agree(shared, tmp_path):
+    import portpicker
+
+    script = tmp_path / "worker.py"
+    script.write_text(WORKER.format(repo=str(REPO)))
+    port = portpicker.pick_unused_port()
+    procs = []
+    for pid in range(2):
+        env = _env(shared["cache"], shared["data"])
+        env.update(BOREJAX_COORDINATOR=f"127.0.0.1:{port}", BOREJAX_NUM_PROCESSES="2",
+                   BOREJAX_PROCESS_ID=str(pid), JAX_PLATFORMS="cpu")
+        procs.append(subprocess.Popen([sys.executable, str(script), "dist"], cwd=REPO, env=env,
+                                      stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True))
+    outs = []
+    for p in procs:
+        stdout, stderr = p.communicate(timeout=600)
+        assert p.returncode == 0, stderr[-3000:]
+        outs.append(_result(stdout))
+    assert outs[0]["n"] == outs[1]["n"] == 2
+    np.testing.assert_array_equal(np.asarray(outs[0]["all"]), np.asarray(outs[1]["all"]))
+    # And the two-process global batch gives the single-process step's result.
+    single = subprocess.run([sys.executable, str(script), "devices"], cwd=REPO,
+                            env=_env(shared["cache"], shared["data"]), capture_output=True, text=True,
+                            timeout=600)
+    assert single.returncode == 0, single.stderr[-3000:]
+    np.testing.assert_allclose(np.asarray(outs[0]["all"]), np.asarray(_result(single.stdout)["one"]),
+                               rtol=1e-5, atol=1e-6)

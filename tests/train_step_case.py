@@ -1,0 +1,61 @@
+"""A fixed train-step case shared by the data-parallel tests (one device, 4 devices, 2 processes).
+
+Not a test module: the worker scripts of tests/test_train.py import it.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+HEIGHT, WIDTH, BATCH, REFS = 64, 64, 4, 2
+
+
+def build_case(seed: int = 0) -> dict:
+    """A deterministic batch: smooth random images, K, positive pseudo depth."""
+    rng = np.random.default_rng(seed)
+    base = rng.uniform(0, 1, (BATCH, HEIGHT // 8, WIDTH // 8, 3)).astype(np.float32)
+    tgt = np.repeat(np.repeat(base, 8, 1), 8, 2) + 0.05 * rng.standard_normal((BATCH, HEIGHT, WIDTH, 3))
+    refs = np.stack([np.roll(tgt, s, axis=2) for s in (1, -1)], axis=1)
+    K = np.tile(np.array([[50.0, 0, WIDTH / 2], [0, 50.0, HEIGHT / 2], [0, 0, 1]], np.float32), (BATCH, 1, 1))
+    pseudo = rng.uniform(1.0, 5.0, (BATCH, HEIGHT, WIDTH, 1)).astype(np.float32)
+    return {"tgt_img": np.clip(tgt, 0, 1).astype(np.float32), "ref_imgs": np.clip(refs, 0, 1).astype(np.float32),
+            "K": K, "pseudo_depth": pseudo}
+
+
+def run_one_step(case: dict, devices, shard: tuple[int, int] = (0, 1)) -> list[float]:
+    """One stage-1 step on a ("data",) mesh of `devices`; returns values sensitive to the whole
+    global batch: loss terms, gradient norm and sums of the updated BatchNorm statistics.
+
+    `shard` = (process index, process count): each process feeds its slice of the batch.
+    """
+    import jax
+
+    from borejax import losses, steps, train
+
+    rng = jax.random.PRNGKey(0)
+    depth_net, pose_net, params, stats = train.init_depth_pose(_Cfg, rng, HEIGHT, WIDTH)
+    state = steps.TrainState.create(params, stats, train.make_optimizer(1e-4, _Cfg))
+    step = train.ShardedStep(steps.make_depth_step(depth_net, pose_net, losses.LossWeights()), train.make_mesh(devices))
+    index, count = shard
+    per = BATCH // count
+    local = {k: v[index * per:(index + 1) * per] for k, v in case.items()}
+    state, metrics = step(step.put_replicated(state), step.put_batch(local), jax.random.PRNGKey(1), None)
+    metrics = train.to_host(metrics)
+    stats_sums = [float(np.sum(np.asarray(x, np.float64))) for x in jax.tree_util.tree_leaves(
+        train.to_host(state.batch_stats))]
+    return [float(metrics[k]) for k in sorted(metrics)] + stats_sums
+
+
+class _Optim:
+    b1, b2 = 0.9, 0.999
+
+
+class _Model:
+    encoder = "mpvit_micro"
+    init_depth = ""
+    init_pose = ""
+
+
+class _Cfg:
+    model = _Model
+    optim = _Optim
