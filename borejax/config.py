@@ -16,8 +16,8 @@ def base_config() -> ml_collections.ConfigDict:
     # "synthetic" generates the built-in dataset on first use; "folder" reads an SC-Depth layout.
     c.data.kind = "synthetic"
     c.data.root = ""  # SC-Depth layout root for kind="folder"; synthetic: cache dir override
-    c.data.height = 128
-    c.data.width = 160
+    c.data.height = 96
+    c.data.width = 128
     c.data.frame_k = 1
     c.data.num_refs = 2
     # Sizes of the built-in synthetic dataset (borejax.data.synthetic.SyntheticConfig fields);
@@ -63,10 +63,31 @@ def base_config() -> ml_collections.ConfigDict:
     c.loss.normal_rank = 0.0
 
     # Per stage: epochs and steps per epoch (0 = one pass over the training samples).
-    c.teacher = ml_collections.ConfigDict(dict(epochs=2, steps_per_epoch=0, lr=3e-4))
-    c.stage1 = ml_collections.ConfigDict(dict(epochs=4, steps_per_epoch=0, lr=1e-4))
-    c.stage2 = ml_collections.ConfigDict(dict(epochs=2, steps_per_epoch=0, lr=1e-4))
+    # The synthetic default is sized to finish in <= 20 minutes on 2 CPU cores (about 3 s per
+    # stage-1 step at 96x128); lr 2e-4 instead of the paper's 1e-4 for that short schedule.
+    c.teacher = ml_collections.ConfigDict(dict(epochs=1, steps_per_epoch=60, lr=3e-4))
+    c.stage1 = ml_collections.ConfigDict(dict(epochs=2, steps_per_epoch=85, lr=2e-4))
+    c.stage2 = ml_collections.ConfigDict(dict(epochs=1, steps_per_epoch=50, lr=1e-4))
 
     c.log_every = 10
     c.checkpoint_every = 100  # steps; every epoch end is checkpointed too
+    return c
+
+
+def paper_config(*, height: int, width: int, batch_size: int, val_protocol: str,
+                 num_classes: int) -> ml_collections.ConfigDict:
+    """A real dataset in SC-Depth's folder layout with the paper's schedule (100 epochs per
+    stage, lr 1e-4); `data.root` must be set on the command line."""
+    c = base_config()
+    c.data.kind = "folder"
+    c.data.height, c.data.width = height, width
+    c.data.val_protocol = val_protocol
+    c.data.num_workers = 4
+    c.batch_size = batch_size
+    c.model.num_classes = num_classes
+    c.teacher.update(epochs=20, steps_per_epoch=0, lr=1e-4)
+    c.stage1.update(epochs=100, steps_per_epoch=0, lr=1e-4)
+    c.stage2.update(epochs=100, steps_per_epoch=0, lr=1e-4)
+    c.log_every = 50
+    c.checkpoint_every = 1000
     return c

@@ -113,7 +113,7 @@ def make_depth_step(depth_net: DepthNet, pose_net: PoseNet, weights: losses.Loss
             return loss, (aux, new_stats)
 
         (loss, (aux, new_stats)), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
-        metrics = {"loss": loss, "grad_norm": optax.global_norm(grads), **aux}
+        metrics = {"loss": loss, "grad_norm": optax.tree.norm(grads), **aux}
         return state.apply_gradients(grads, new_stats), metrics
 
     return step
@@ -144,16 +144,7 @@ def make_teacher_step(seg_net: SegNet) -> Callable:
             return loss, (acc, updates["batch_stats"])
 
         (loss, (acc, new_stats)), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
-        metrics = {"loss": loss, "grad_norm": optax.global_norm(grads), "pixel_acc": acc}
+        metrics = {"loss": loss, "grad_norm": optax.tree.norm(grads), "pixel_acc": acc}
         return state.apply_gradients(grads, new_stats), metrics
 
     return step
-
-
-def make_predict_depth(depth_net: DepthNet) -> Callable:
-    """(variables, images in [0,1]) -> depth, inference mode."""
-
-    def predict(variables: PyTree, images: jax.Array) -> jax.Array:
-        return depth_net.apply(variables, normalize_image(images), train=False)
-
-    return predict

@@ -36,7 +36,7 @@ from tqdm import tqdm
 
 from borejax import checkpoint as bj_checkpoint
 from borejax import losses, metrics, steps
-from borejax.models import DepthNet, PoseNet, SegNet
+from borejax.models import DepthNet, PoseNet, SegNet, init_variables
 
 PyTree = Any
 REPO_ROOT = pathlib.Path(__file__).resolve().parents[1]
@@ -149,12 +149,11 @@ class ShardedStep:
 # --------------------------------------------------------------------------------------------
 # variables
 
-def init_depth_pose(config, rng: jax.Array, height: int, width: int):
+def init_depth_pose(config, seed: int, height: int, width: int):
     depth_net, pose_net = DepthNet(encoder=config.model.encoder), PoseNet()
-    x = jnp.zeros((1, height, width, 3), jnp.float32)
-    k1, k2 = jax.random.split(rng)
-    dv = depth_net.init(k1, x, train=False)
-    pv = pose_net.init(k2, x, x, train=False)
+    x = jax.ShapeDtypeStruct((1, height, width, 3), jnp.float32)
+    dv = init_variables(depth_net, seed, x, train=False)
+    pv = init_variables(pose_net, seed + 1, x, x, train=False)
     if config.model.init_depth:
         dv = _load_matching(config.model.init_depth, dv, "depthnet")
     if config.model.init_pose:
@@ -235,6 +234,9 @@ def plot_curves(workdir: pathlib.Path) -> pathlib.Path | None:
             axes[0].plot([r["step"] for r in tr], [r["loss"] for r in tr], label=stage)
         if va:
             axes[1].plot([r["step"] for r in va], [r["abs_rel"] for r in va], "o-", label=stage)
+        untrained = [r for r in records if r["stage"] == stage and r["kind"] == "val_untrained"]
+        if untrained:
+            axes[1].axhline(untrained[-1]["abs_rel"], color="gray", ls="--", label="untrained")
     axes[0].set(title="training loss", xlabel="step", yscale="log")
     axes[1].set(title="validation AbsRel", xlabel="step")
     for ax in axes:
@@ -253,43 +255,26 @@ def plot_curves(workdir: pathlib.Path) -> pathlib.Path | None:
 # --------------------------------------------------------------------------------------------
 # validation
 
-def validate(predict, variables: PyTree, root: pathlib.Path, config) -> tuple[dict, np.ndarray]:
-    """Depth metrics (median-scaled) and DBE on the validation scenes; returns (means, depths)."""
+def validate(depth_net: DepthNet, variables: PyTree, root: pathlib.Path, config) -> tuple[dict, np.ndarray]:
+    """Depth metrics (median-scaled) and DBE on the validation scenes, through the same
+    `borejax.evaluate.evaluate_depth` as `python -m borejax.evaluate`; also returns the depth of
+    the first `num_val_images` frames for TensorBoard."""
     from borejax.data import pipeline
+    from borejax.evaluate import evaluate_depth
+    from borejax.infer import depth_forward
 
-    sums: dict[str, float] = {}
-    count = 0
-    dbe_acc, dbe_comp = [], []
-    shown = []
-    batches = pipeline.eval_batches(root, "val", height=config.data.height, width=config.data.width,
-                                    batch_size=config.data.val_batch_size)
-    for i, batch in enumerate(batches):
-        if config.data.val_max_batches and i >= config.data.val_max_batches:
-            break
-        n = len(batch["img"])
-        # Pad a short last batch so the jitted forward keeps one shape (one compile).
-        img = np.concatenate([batch["img"], np.repeat(batch["img"][-1:], config.data.val_batch_size - n, 0)])
-        pred = np.asarray(predict(variables, jnp.asarray(img)))[:n]
-        gt = np.asarray(batch["depth"], np.float32)
-        errs = metrics.depth_errors(gt, pred, config.data.val_protocol)
-        for k, v in errs.items():
-            sums[k] = sums.get(k, 0.0) + float(v) * n
-        count += n
-        for j in range(n):
-            edges = batch["edges"][j] if "edges" in batch else metrics.edges_from_depth(gt[j])
-            pred_full = metrics.resize_bilinear(pred[j:j + 1, ..., 0], *gt.shape[1:])[0]
-            acc, comp = metrics.depth_boundary_error(edges, pred_full)
-            if np.isfinite(acc):
-                dbe_acc.append(acc)
-                dbe_comp.append(comp)
-        if len(shown) < config.data.num_val_images:
-            shown.extend(pred[: config.data.num_val_images - len(shown), ..., 0])
-    if count == 0:
-        raise TrainingError(f"{root}: the validation split has no images (check val.txt)")
-    means = {k: v / count for k, v in sums.items()}
-    means["dbe_acc"] = float(np.mean(dbe_acc)) if dbe_acc else float("nan")
-    means["dbe_comp"] = float(np.mean(dbe_comp)) if dbe_comp else float("nan")
-    return means, np.stack(shown) if shown else np.zeros((0, 1, 1), np.float32)
+    def batches():
+        return pipeline.eval_batches(root, "val", height=config.data.height, width=config.data.width,
+                                     batch_size=config.data.val_batch_size)
+
+    result = evaluate_depth(variables, depth_net, batches(), config.data.val_protocol,
+                            max_batches=config.data.val_max_batches or None)
+    if not result.get("num_images"):
+        raise TrainingError(f"{root}: the validation split has no images (check training/val.txt)")
+    first = next(batches())
+    shown = np.asarray(depth_forward()(depth_net, variables, np.asarray(first["img"], np.float32)))
+    values = {k: float(v) for k, v in result.items() if isinstance(v, (int, float))}
+    return values, shown[: config.data.num_val_images, ..., 0]
 
 
 def format_row(stage: str, epoch: int, values: dict) -> str:
@@ -342,12 +327,12 @@ def run_stage(stage: str, config, workdir: pathlib.Path, root: pathlib.Path, mes
     teacher_vars = None
     if stage == "teacher":
         seg_net = SegNet(num_classes=config.model.num_classes, encoder=config.model.teacher_encoder)
-        v = seg_net.init(rng, jnp.zeros((1, height, width, 3)), train=False)
+        v = init_variables(seg_net, config.seed, jax.ShapeDtypeStruct((1, height, width, 3), jnp.float32), train=False)
         state = steps.TrainState.create(v["params"], v.get("batch_stats", {}), tx)
         step_fn = steps.make_teacher_step(seg_net)
-        predict = None
+        depth_net = None
     else:
-        depth_net, pose_net, params, stats = init_depth_pose(config, rng, height, width)
+        depth_net, pose_net, params, stats = init_depth_pose(config, config.seed + 10, height, width)
         if stage == "stage2":
             params, stats = init["depth_pose_params"], init["depth_pose_stats"]
             teacher_vars = init["teacher_vars"]
@@ -355,7 +340,6 @@ def run_stage(stage: str, config, workdir: pathlib.Path, root: pathlib.Path, mes
         teacher = SegNet(num_classes=config.model.num_classes, encoder=config.model.teacher_encoder) \
             if stage == "stage2" else None
         step_fn = steps.make_depth_step(depth_net, pose_net, loss_weights(config, stage), teacher)
-        predict = jax.jit(steps.make_predict_depth(depth_net))
 
     sharded = ShardedStep(step_fn, mesh)
     mngr = ocp.CheckpointManager(
@@ -380,6 +364,14 @@ def run_stage(stage: str, config, workdir: pathlib.Path, root: pathlib.Path, mes
                                                 meta=ocp.args.JsonSave(meta)), force=True)
         mngr.wait_until_finished()
 
+    if stage == "stage1" and start == 0 and pid == 0:
+        # The untrained network's score: the reference that "it learns" is measured against.
+        val, _ = validate(depth_net, to_host({"params": state.params["depth"],
+                                            "batch_stats": state.batch_stats["depth"]}), root, config)
+        logger.scalars(stage, 0, val, kind="val_untrained")
+        meta["untrained_val"] = val
+        print(format_row(stage, 0, val).replace("validation", "validation (untrained)"), flush=True)
+
     bar = tqdm(total=total_steps, initial=start, desc=stage, disable=pid != 0, dynamic_ncols=True,
                file=sys.stdout)
     t0 = time.time()
@@ -400,10 +392,10 @@ def run_stage(stage: str, config, workdir: pathlib.Path, root: pathlib.Path, mes
             epoch_end = (step + 1) % steps_per_epoch == 0
             if epoch_end:
                 meta["epoch"] = (step + 1) // steps_per_epoch
-                if predict is not None and pid == 0:
+                if depth_net is not None and pid == 0:
                     # Validation runs on process 0 from host copies, outside the sharded mesh.
                     variables = to_host({"params": state.params["depth"], "batch_stats": state.batch_stats["depth"]})
-                    val, shown = validate(predict, variables, root, config)
+                    val, shown = validate(depth_net, variables, root, config)
                     logger.scalars(stage, step, val, kind="val")
                     logger.images(stage, step, shown)
                     tqdm.write(format_row(stage, meta["epoch"], val), file=sys.stdout)
@@ -422,6 +414,7 @@ def run_stage(stage: str, config, workdir: pathlib.Path, root: pathlib.Path, mes
     elapsed = time.time() - t0
     summary = {"stage": stage, "steps": total_steps, "best_metric": meta["best_metric"],
                "best_epoch": meta["best_epoch"], "best_val": meta.get("best_val"),
+               "untrained_val": meta.get("untrained_val"),
                "seconds_this_run": elapsed, "compiles": sharded.cache_size()}
     mngr.close()
     if pid == 0:

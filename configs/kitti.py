@@ -9,22 +9,9 @@ A KITTI user without segmentation labels passes a converted teacher with
 --config.model.teacher_checkpoint=DIR (tools/convert_checkpoint.py).
 """
 
-from borejax.config import base_config
+from borejax.config import paper_config
 
 
 def get_config():
-    c = base_config()
-    c.data.kind = "folder"
-    c.data.height = 256
-    c.data.width = 832
-    c.data.val_protocol = "kitti"
-    c.data.num_workers = 4
-    c.data.val_max_batches = 1000
-    c.batch_size = 4
-    c.model.num_classes = 19  # Cityscapes-style classes
-    c.teacher.update(epochs=20, steps_per_epoch=0, lr=1e-4)
-    c.stage1.update(epochs=100, steps_per_epoch=0)
-    c.stage2.update(epochs=100, steps_per_epoch=0)
-    c.log_every = 50
-    c.checkpoint_every = 1000
-    return c
+    return paper_config(height=256, width=832, batch_size=4, val_protocol="kitti",
+                        num_classes=19)  # Cityscapes-style classes

@@ -167,25 +167,35 @@ def _result(stdout: str) -> dict:
     return json.loads(line[-1][len("RESULT "):])
 
 
-def test_four_cpu_devices_equal_one_device(shared, tmp_path):
-    script = tmp_path / "worker.py"
+@pytest.fixture(scope="module")
+def worker_script(shared):
+    script = shared["base"] / "worker.py"
     script.write_text(WORKER.format(repo=str(REPO)))
+    return script
+
+
+@pytest.fixture(scope="module")
+def four_devices(shared, worker_script):
+    """One step on 1 of 4 forced host devices and on all 4, in one subprocess."""
     env = _env(shared["cache"], shared["data"])
     env["XLA_FLAGS"] = "--xla_force_host_platform_device_count=4"
-    res = subprocess.run([sys.executable, str(script), "devices"], cwd=REPO, env=env, capture_output=True,
+    res = subprocess.run([sys.executable, str(worker_script), "devices"], cwd=REPO, env=env, capture_output=True,
                          text=True, timeout=600)
     assert res.returncode == 0, res.stderr[-3000:]
-    out = _result(res.stdout)
-    assert out["n"] == 4
-    one, four = np.asarray(out["one"]), np.asarray(out["all"])
+    return _result(res.stdout)
+
+
+def test_four_cpu_devices_equal_one_device(four_devices):
+    assert four_devices["n"] == 4
+    one, four = np.asarray(four_devices["one"]), np.asarray(four_devices["all"])
+    assert one.size > 10 and np.all(np.isfinite(one))
     np.testing.assert_allclose(four, one, rtol=1e-5, atol=1e-6)
 
 
-def test_two_processes_with_jax_distributed_agree(shared, tmp_path):
+def test_two_processes_with_jax_distributed_agree(shared, worker_script, four_devices):
     import portpicker
 
-    script = tmp_path / "worker.py"
-    script.write_text(WORKER.format(repo=str(REPO)))
+    script = worker_script
     port = portpicker.pick_unused_port()
     procs = []
     for pid in range(2):
@@ -201,10 +211,6 @@ def test_two_processes_with_jax_distributed_agree(shared, tmp_path):
         outs.append(_result(stdout))
     assert outs[0]["n"] == outs[1]["n"] == 2
     np.testing.assert_array_equal(np.asarray(outs[0]["all"]), np.asarray(outs[1]["all"]))
-    # And the two-process global batch gives the single-process step's result.
-    single = subprocess.run([sys.executable, str(script), "devices"], cwd=REPO,
-                            env=_env(shared["cache"], shared["data"]), capture_output=True, text=True,
-                            timeout=600)
-    assert single.returncode == 0, single.stderr[-3000:]
-    np.testing.assert_allclose(np.asarray(outs[0]["all"]), np.asarray(_result(single.stdout)["one"]),
+    # And the two-process global batch gives the single-device step's result.
+    np.testing.assert_allclose(np.asarray(outs[0]["all"]), np.asarray(four_devices["one"]),
                                rtol=1e-5, atol=1e-6)

@@ -32,8 +32,7 @@ def run_one_step(case: dict, devices, shard: tuple[int, int] = (0, 1)) -> list[f
 
     from borejax import losses, steps, train
 
-    rng = jax.random.PRNGKey(0)
-    depth_net, pose_net, params, stats = train.init_depth_pose(_Cfg, rng, HEIGHT, WIDTH)
+    depth_net, pose_net, params, stats = train.init_depth_pose(_Cfg, 0, HEIGHT, WIDTH)
     state = steps.TrainState.create(params, stats, train.make_optimizer(1e-4, _Cfg))
     step = train.ShardedStep(steps.make_depth_step(depth_net, pose_net, losses.LossWeights()), train.make_mesh(devices))
     index, count = shard

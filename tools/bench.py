@@ -28,7 +28,21 @@ from benchlib import common  # noqa: E402
 # section name → module under tools/benchlib/
 SECTIONS = {
     "model": "benchlib.model",
+    "losses": "benchlib.losses",
+    "data": "benchlib.data",
+    "onnx": "benchlib.onnx",
+    "train": "benchlib.train",
 }
+
+
+def _as_result(result) -> dict:
+    """Sections may return just a list of row dicts; their keys become the columns."""
+    if isinstance(result, dict):
+        return result
+    keys: list[str] = []
+    for row in result:
+        keys += [k for k in row if k not in keys]
+    return {"rows": list(result), "columns": [(k, k) for k in keys]}
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -40,15 +54,17 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="section", required=True, metavar="SECTION")
     for name, module_name in SECTIONS.items():
         module = importlib.import_module(module_name)
-        section = sub.add_parser(name, help=module.DESCRIPTION, description=module.DESCRIPTION, parents=[common_args])
-        module.add_arguments(section)
+        description = getattr(module, "DESCRIPTION", " ".join((module.__doc__ or name).split("\n\n")[0].split()))
+        section = sub.add_parser(name, help=description, description=description, parents=[common_args])
+        if hasattr(module, "add_arguments"):
+            module.add_arguments(section)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     module = importlib.import_module(SECTIONS[args.section])
-    result = module.run(args)
+    result = _as_result(module.run(args))
     result = {"section": args.section, "quick": args.quick, "machine": common.machine(), **result}
     print(f"## {args.section}\n")
     print(common.markdown_table(result["rows"], result["columns"]))

@@ -43,8 +43,6 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--batch-size", type=int, default=1, help="static batch size (default 1)")
     p.add_argument("--fp16", action="store_true", help="also write a float16 copy and report its error")
     p.add_argument("--rtol", type=float, default=1e-4, help="max relative depth error ORT vs JAX (default 1e-4)")
-    p.add_argument("--no-optimize", action="store_true",
-                   help="keep jax2onnx's graph as traced (no BatchNorm / constant folding, no Transpose sinking)")
     p.add_argument("--report", help="write the export checks (ops, parity, fp16 error) as JSON here")
     return p
 
@@ -70,7 +68,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         report = export_depthnet(
             variables, encoder=meta.get("encoder", "mpvit_tiny"), height=args.height, width=args.width,
             output=out, dynamic_batch=args.dynamic_batch, batch_size=args.batch_size, fp16=args.fp16,
-            rtol=args.rtol, optimize=not args.no_optimize)
+            rtol=args.rtol)
     except (UserError, ValueError, ExportError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

@@ -4,14 +4,15 @@ jax2onnx writes a faithful but literal graph: NHWC activations with a Transpose 
 Conv, BatchNormalization after each bias-free Conv, index constants behind Cast nodes and, with a
 symbolic batch, Shape→Gather chains that only read static dimensions. TensorRT and ONNX Runtime
 re-optimise a graph themselves, but a small, static graph parses faster, profiles readably and
-leaves less to a parser's luck. The passes here are exact rewrites (up to float rounding in the
-BatchNorm folding):
+leaves less to a parser's luck. The passes here are exact rewrites, up to float rounding (folded
+BatchNorm weights, fused LayerNormalization / GELU kernels, one 2-D Resize for two 1-D ones):
 
 - ``fold_constants``: evaluate nodes whose inputs are all constant; fold ``Shape`` (and
   ``Gather``/``Slice`` of a ``Shape``) where the dimensions read are static.
 - ``fold_batchnorm``: Conv → BatchNormalization (inference) becomes one Conv with scaled weights.
 - ``sink_transposes``: move a Transpose below elementwise ops (unary, or binary with a constant or
-  with an equally transposed operand) and cancel Transpose pairs that compose to the identity.
+  with an equally transposed operand), Concat, Resize and Pad, and cancel Transpose pairs that
+  compose to the identity.
 - ``fuse_hardswish``: the four-op x·clip(x+3, 0, 6)/6 becomes one ``HardSwish``.
 - ``fuse_resize_and_pad``: the literal 2x bilinear upsampling and reflection padding become
   ``Resize`` (linear, half_pixel) and ``Pad`` (reflect), each replacement checked numerically;
@@ -414,7 +415,7 @@ def fuse_layernorm(model: onnx.ModelProto) -> bool:
             n = producer.get(name)
         return name
 
-    def split(n: onnx.NodeProto, want_const: bool):
+    def split(n: onnx.NodeProto):
         """(const input, other input) of a binary node, or None."""
         a, b = n.input[0], n.input[1]
         if const(b) is not None:
@@ -436,7 +437,7 @@ def fuse_layernorm(model: onnx.ModelProto) -> bool:
     for add in list(g.node):
         if add.op_type != "Add" or len(add.input) != 2:
             continue
-        sp = split(add, True)
+        sp = split(add)
         if sp is None:
             continue
         bias_name, mul_out = sp
@@ -448,7 +449,7 @@ def fuse_layernorm(model: onnx.ModelProto) -> bool:
             s2, m2 = node(centred, "Sub"), node(scaled, "Mul")
             if s2 is None or m2 is None:
                 continue
-            sp2 = split(m2, True)
+            sp2 = split(m2)
             if sp2 is None:
                 continue
             scale_name, inv_out = sp2
@@ -465,7 +466,7 @@ def fuse_layernorm(model: onnx.ModelProto) -> bool:
             a_eps = node(sqrt.input[0], "Add") if sqrt is not None else None
             if a_eps is None:
                 continue
-            sp3 = split(a_eps, True)
+            sp3 = split(a_eps)
             if sp3 is None or const(sp3[0]).size != 1:
                 continue
             eps = float(const(sp3[0]).reshape(()))
@@ -963,7 +964,7 @@ def collapse_split_transpose_merge(model: onnx.ModelProto) -> bool:
         t.input[0] = r1.input[0]
         del t.attribute[:]
         t.attribute.append(helper.make_attribute("perm", new_perm))
-        t.output[0], old = r2.output[0], t.output[0]
+        t.output[0] = r2.output[0]
         g.node.remove(r2)
         changed = True
     return changed

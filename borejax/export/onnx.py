@@ -376,7 +376,6 @@ def export_depthnet(
     batch_size: int = 1,
     fp16: bool = False,
     rtol: float = 1e-4,
-    optimize: bool = True,
     seed: int = 0,
     log: Callable[[str], None] | None = print,
 ) -> dict[str, Any]:
@@ -413,8 +412,9 @@ def export_depthnet(
     say(f"tracing DepthNet({encoder}) at {height}x{width} with jax2onnx (opset {OPSET})...")
     onnx_model = trace_onnx(fn, (batch_size, 3, height, width), dynamic_batch=dynamic_batch, optimize=False)
     report["op_counts_traced"] = graph_opt.op_counts(onnx_model)
-    if optimize:
-        onnx_model = graph_opt.optimize(onnx_model)
+    # The clean-up is not optional: the traced graph computes conv weights with Transposes,
+    # which the TensorRT parser rejects.
+    onnx_model = graph_opt.optimize(onnx_model)
     set_io_shapes(onnx_model, "N" if dynamic_batch else batch_size, height, width)
     report["export_s"] = time.perf_counter() - t0
     try:

@@ -1,0 +1,124 @@
+"""Section `train`: the real stage-2 train step (DepthNet + PoseNet + frozen teacher + every
+stage-2 loss + Adam), jitted as `borejax.train` jits it — step time, images/s, compile time and
+peak memory, optionally under several XLA flag sets (each in a fresh subprocess, since XLA reads
+its flags once per process).
+
+  python tools/bench.py train                                  # 256x320 and 128x160, batch 4, 3 frames
+  python tools/bench.py train --xla-flags "" "--xla_cpu_use_onednn=true"
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import subprocess
+import sys
+import time
+
+DESCRIPTION = "stage-2 train step (networks + losses + Adam): step time, images/s, compile time, peak memory"
+COLUMNS = [
+    ("size", "input HxW"),
+    ("batch", "batch"),
+    ("xla_flags", "XLA_FLAGS"),
+    ("median_s", "median s/step"),
+    ("min_s", "min s/step"),
+    ("images_per_s", "target images/s"),
+    ("iters", "steps timed"),
+    ("compile_s", "trace+compile s"),
+    ("xla_temp_mb", "XLA temp MB"),
+    ("peak_rss_mb", "peak RSS MB"),
+    ("device", "device"),
+]
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--sizes", default="256x320,128x160", help="comma-separated HxW (default: 256x320,128x160)")
+    parser.add_argument("--batch", type=int, default=4, help="batch size (default: 4; 3 frames per sample)")
+    parser.add_argument("--iters", type=int, default=5, help="timed steps after 1 warm-up (default: 5; --quick: 1)")
+    parser.add_argument("--encoder", default="mpvit_tiny", help="DepthNet and teacher encoder family (default: mpvit_tiny)")
+    parser.add_argument("--xla-flags", action="append", default=None, metavar="FLAGS",
+                        help="an XLA_FLAGS set to compare (repeat the option; one subprocess each; "
+                             "default: the environment's). Write --xla-flags=... for values starting with --")
+    parser.add_argument("--one", default=None, help=argparse.SUPPRESS)  # internal: one measurement in this process
+
+
+def measure(size: str, batch: int, iters: int, encoder: str) -> dict:
+    """One measurement in this process: build, compile and time the step."""
+    import jax
+    import numpy as np
+
+    from borejax import losses, steps, train
+    from borejax.models import SegNet, init_variables
+
+    h, w = (int(v) for v in size.split("x"))
+    rng = np.random.default_rng(0)
+
+    class Cfg:  # the fields train.init_depth_pose / make_optimizer read
+        class model:
+            pass
+        class optim:
+            b1, b2 = 0.9, 0.999
+    Cfg.model.encoder, Cfg.model.init_depth, Cfg.model.init_pose = encoder, "", ""
+
+    key = jax.random.PRNGKey(0)
+    depth_net, pose_net, params, stats = train.init_depth_pose(Cfg, 0, h, w)
+    teacher = SegNet(num_classes=7, encoder=encoder + ("_mlp4" if encoder == "mpvit_tiny" else ""))
+    teacher_vars = init_variables(teacher, 1, np.zeros((1, h, w, 3), np.float32), train=False)
+    state = steps.TrainState.create(params, stats, train.make_optimizer(1e-4, Cfg))
+    step = train.ShardedStep(steps.make_depth_step(depth_net, pose_net, losses.LossWeights(), teacher),
+                             train.make_mesh())
+    batch = {
+        "tgt_img": rng.uniform(0, 1, (batch, h, w, 3)).astype(np.float32),
+        "ref_imgs": rng.uniform(0, 1, (batch, 2, h, w, 3)).astype(np.float32),
+        "K": np.tile(np.array([[0.8 * w, 0, w / 2], [0, 0.8 * w, h / 2], [0, 0, 1]], np.float32), (batch, 1, 1)),
+        "pseudo_depth": rng.uniform(1, 5, (batch, h, w, 1)).astype(np.float32),
+    }
+    dev_batch = step.put_batch(batch)
+    state = step.put_replicated(state)
+    teacher_vars = step.put_replicated(teacher_vars)
+    t0 = time.perf_counter()
+    compiled = step._fn.lower(state, dev_batch, key, teacher_vars).compile()
+    compile_s = time.perf_counter() - t0
+    mem = compiled.memory_analysis()
+    temp_mb = getattr(mem, "temp_size_in_bytes", 0) / 2**20 if mem is not None else float("nan")
+    times = []
+    for i in range(iters + 1):
+        t0 = time.perf_counter()
+        state, m = step(state, dev_batch, jax.random.fold_in(key, i), teacher_vars)
+        jax.block_until_ready(m)
+        if i:  # the first call pays for the executable's first run
+            times.append(time.perf_counter() - t0)
+    med = float(np.median(times))
+    return {"size": size, "batch": batch["tgt_img"].shape[0], "median_s": round(med, 3),
+            "min_s": round(min(times), 3), "images_per_s": round(batch["tgt_img"].shape[0] / med, 2),
+            "iters": iters, "compile_s": round(compile_s, 1), "xla_temp_mb": round(temp_mb, 1),
+            "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
+            "device": str(jax.devices()[0].device_kind), "loss": float(m["loss"])}
+
+
+def run(args) -> dict:
+    if args.one:
+        print("RESULT " + json.dumps(measure(args.one, args.batch, args.iters, args.encoder)), flush=True)
+        sys.exit(0)
+    iters = 1 if args.quick else args.iters
+    sizes = ["64x96"] if args.quick else args.sizes.split(",")
+    flag_sets = args.xla_flags if args.xla_flags is not None else [os.environ.get("XLA_FLAGS", "")]
+    rows = []
+    for flags in flag_sets:
+        for size in sizes:
+            env = dict(os.environ, XLA_FLAGS=flags)
+            cmd = [sys.executable, os.path.join(os.path.dirname(os.path.dirname(__file__)), "bench.py"), "train",
+                   "--one", size, "--batch", str(args.batch), "--iters", str(iters), "--encoder", args.encoder]
+            res = subprocess.run(cmd, env=env, capture_output=True, text=True)
+            line = [x for x in res.stdout.splitlines() if x.startswith("RESULT ")]
+            if res.returncode != 0 or not line:
+                raise SystemExit(f"bench train: {size} with XLA_FLAGS={flags!r} failed:\n{res.stderr[-3000:]}")
+            row = json.loads(line[-1][len("RESULT "):])
+            row["xla_flags"] = flags or "(none)"
+            rows.append(row)
+    notes = ["Each row is a fresh process: compile time is a cold compile (no persistent cache).",
+             "PyTorch reference measured on this machine kind (issue 6): about 10.5 s/step at 256x320 and "
+             "3.1 s/step at 128x160, batch 4; target for borejax: <= 5.2 s and <= 1.5 s."]
+    return {"rows": rows, "columns": COLUMNS, "notes": notes}
