@@ -68,8 +68,9 @@ def maybe_initialize_distributed() -> None:
     coord = os.environ.get("BOREJAX_COORDINATOR")
     if not coord:
         return
-    if jax.default_backend() == "cpu" or os.environ.get("JAX_PLATFORMS", "") == "cpu":
-        jax.config.update("jax_cpu_collectives_implementation", "gloo")
+    # Cross-process collectives on CPU need gloo; the setting is ignored by other backends. (Asking
+    # jax for its backend here would initialise it, which must not happen before initialize().)
+    jax.config.update("jax_cpu_collectives_implementation", "gloo")
     jax.distributed.initialize(coordinator_address=coord,
                                num_processes=int(os.environ["BOREJAX_NUM_PROCESSES"]),
                                process_id=int(os.environ["BOREJAX_PROCESS_ID"]))
@@ -227,18 +228,21 @@ def plot_curves(workdir: pathlib.Path) -> pathlib.Path | None:
 
     records = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
     fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    # Stage 2 continues stage 1: draw it after stage 1's last step.
+    stage1_steps = [r["step"] for r in records if r["stage"] == "stage1"]
+    offset = {"teacher": 0, "stage1": 0, "stage2": (max(stage1_steps) + 1) if stage1_steps else 0}
     for stage in STAGES:
         tr = [r for r in records if r["stage"] == stage and r["kind"] == "train"]
         va = [r for r in records if r["stage"] == stage and r["kind"] == "val" and "abs_rel" in r]
         if tr:
-            axes[0].plot([r["step"] for r in tr], [r["loss"] for r in tr], label=stage)
+            axes[0].plot([r["step"] + offset[stage] for r in tr], [r["loss"] for r in tr], label=stage)
         if va:
-            axes[1].plot([r["step"] for r in va], [r["abs_rel"] for r in va], "o-", label=stage)
+            axes[1].plot([r["step"] + offset[stage] for r in va], [r["abs_rel"] for r in va], "o-", label=stage)
         untrained = [r for r in records if r["stage"] == stage and r["kind"] == "val_untrained"]
         if untrained:
             axes[1].axhline(untrained[-1]["abs_rel"], color="gray", ls="--", label="untrained")
-    axes[0].set(title="training loss", xlabel="step", yscale="log")
-    axes[1].set(title="validation AbsRel", xlabel="step")
+    axes[0].set(title="training loss", xlabel="step (stage 2 after stage 1)", yscale="log")
+    axes[1].set(title="validation AbsRel (median-scaled)", xlabel="step (stage 2 after stage 1)")
     for ax in axes:
         ax.grid(alpha=0.3)
         if ax.lines:
@@ -522,11 +526,12 @@ def main(argv=None) -> int:
     from absl import app, flags
     from ml_collections import config_flags
 
-    flags_ = flags.FlagValues()
-    config_flags.DEFINE_config_file("config", str(DEFAULT_CONFIG), "Training config file (configs/*.py).",
-                                    flag_values=flags_, lock_config=True)
-    flags.DEFINE_string("workdir", "runs/default", "Where checkpoints, logs and exports go.", flag_values=flags_)
     argv = sys.argv if argv is None else [sys.argv[0]] + list(argv)
+    flags_ = flags.FlagValues()
+    # ml_collections finds the --config.FIELD overrides by scanning the argv it is given here.
+    config_flags.DEFINE_config_file("config", str(DEFAULT_CONFIG), "Training config file (configs/*.py).",
+                                    flag_values=flags_, lock_config=True, sys_argv=argv)
+    flags.DEFINE_string("workdir", "runs/default", "Where checkpoints, logs and exports go.", flag_values=flags_)
     if any(a in ("-h", "--help", "--helpfull") for a in argv[1:]):
         print(__doc__)
         print(flags_.main_module_help() if hasattr(flags_, "main_module_help") else "")
