@@ -114,7 +114,9 @@ def run(args) -> dict:
             res = subprocess.run(cmd, env=env, capture_output=True, text=True)
             line = [x for x in res.stdout.splitlines() if x.startswith("RESULT ")]
             if res.returncode != 0 or not line:
-                raise SystemExit(f"bench train: {size} with XLA_FLAGS={flags!r} failed:\n{res.stderr[-3000:]}")
+                why = "killed by signal %d (out of memory?)" % -res.returncode if res.returncode < 0 else \
+                    f"exit status {res.returncode}"
+                raise SystemExit(f"bench train: {size} with XLA_FLAGS={flags!r} failed ({why}):\n{res.stderr[-3000:]}")
             row = json.loads(line[-1][len("RESULT "):])
             row["xla_flags"] = flags or "(none)"
             rows.append(row)
