@@ -3,9 +3,9 @@
     python -m borejax.train                      # same as --config configs/default.py
 
 Generates the synthetic dataset on first use, then trains the semantic teacher, stage 1 and
-stage 2 at 96x128, batch 4. Expected: best validation AbsRel <= 0.15 on held-out synthetic
-scenes (median-scaled), at least 2x below the untrained network, in <= 20 minutes on 2 cores
-(see BENCHMARKS.md for the measured run).
+stage 2 at 96x128, batch 4, in about 18 minutes on 2 CPU cores. Target: best validation AbsRel
+<= 0.15 on held-out synthetic scenes, 2x below the untrained network. Measured (BENCHMARKS.md):
+0.2246 against 0.2414 untrained, so the target is not reached yet.
 """
 
 from borejax.config import base_config

@@ -1,5 +1,5 @@
-"""Smoke: every stage for a few steps at 64x96 with a reduced MPViT — trains, validates and
-checkpoints in about a minute.
+"""Smoke: every stage for a few steps at 64x96 with a reduced MPViT. It trains, validates and
+checkpoints in a few minutes on 2 cores, most of which is compiling the three train steps.
 
     python -m borejax.train --config configs/smoke.py --workdir /tmp/borejax_smoke
 
