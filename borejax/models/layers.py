@@ -89,8 +89,9 @@ _DEPTHWISE_IMPL = contextvars.ContextVar("borejax_depthwise_impl", default="auto
 
 @contextlib.contextmanager
 def depthwise_impl(impl: str) -> Iterator[None]:
-    """Choose how depthwise convs are traced: "shifted" (a sum of k² shifted, scaled copies: on
-    XLA:CPU 10-30x faster than a grouped conv), "conv" (one grouped conv: what an ONNX / TensorRT
+    """Choose how depthwise and 1x1 convs are traced: "shifted" (depthwise as a sum of k² shifted,
+    scaled copies, 10-30x faster than XLA:CPU's grouped conv; 1x1 as a matmul, whose backward is
+    about 3x faster there than the conv's), "conv" (one conv op each: what an ONNX / TensorRT
     export wants) or "auto" (shifted on CPU, conv elsewhere). Same variables either way."""
     if impl not in ("auto", "shifted", "conv"):
         raise ValueError(f"depthwise impl must be 'auto', 'shifted' or 'conv', got {impl!r}")
@@ -146,13 +147,42 @@ class DepthwiseConv(nn.Module):
         return y
 
 
+class PointwiseConv(nn.Module):
+    """1x1 conv (stride s, no padding) with nn.Conv's variables (`kernel` (1, 1, C, F), `bias`).
+
+    On the CPU it is a strided slice and a matmul: XLA:CPU computes a 1x1 convolution's weight
+    gradient as a slow convolution, a matmul's as a fast one."""
+
+    features: int
+    stride: int = 1
+    use_bias: bool = True
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        s = self.stride
+        kernel = self.param("kernel", nn.initializers.lecun_normal(), (1, 1, x.shape[-1], self.features),
+                            jnp.float32)
+        if _use_shifted():
+            xs = x if s == 1 else x[:, ::s, ::s]
+            y = jnp.einsum("bhwc,cf->bhwf", xs, kernel[0, 0])
+        else:
+            y = jax.lax.conv_general_dilated(x, kernel, (s, s), ((0, 0), (0, 0)),
+                                             dimension_numbers=("NHWC", "HWIO", "NHWC"))
+        if self.use_bias:
+            y = y + self.param("bias", nn.initializers.zeros_init(), (self.features,), jnp.float32)
+        return y
+
+
 def conv(features: int, kernel_size: int = 1, *, stride: int = 1, padding: int | None = None,
          groups: int = 1, use_bias: bool = True, name: str | None = None) -> nn.Conv:
     """A flax Conv named like the PyTorch layer it mirrors (padding defaults to k // 2).
-    Depthwise (`groups` = input channels) convs are a `DepthwiseConv`; pass `groups` for those."""
+    Depthwise (`groups` = input channels) convs are a `DepthwiseConv`; pass `groups` for those.
+    Unpadded 1x1 convs are a `PointwiseConv` (same variables)."""
     p = kernel_size // 2 if padding is None else padding
     if groups > 1:
         return DepthwiseConv(features, kernel_size, stride, p, use_bias, name=name)
+    if kernel_size == 1 and p == 0:
+        return PointwiseConv(features, stride, use_bias, name=name)
     return nn.Conv(
         features,
         (kernel_size, kernel_size),
