@@ -36,9 +36,6 @@ def base_config() -> ml_collections.ConfigDict:
     c.model = ml_collections.ConfigDict()
     c.model.encoder = "mpvit_tiny"
     c.model.teacher_encoder = "mpvit_tiny_mlp4"
-    # Recompute activations block by block in the backward pass: the same numbers with less
-    # memory (needed for 256x320, batch 4, on a 24 GB machine) at about a third more compute.
-    c.model.remat = False
     c.model.num_classes = 7  # segmentation classes of the teacher's labels (synthetic: 7)
     # Optional converted checkpoints (tools/convert_checkpoint.py output directories).
     c.model.init_depth = ""     # DepthNet (or an ImageNet MPViT encoder) to start stage 1 from

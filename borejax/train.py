@@ -151,8 +151,7 @@ class ShardedStep:
 # variables
 
 def init_depth_pose(config, seed: int, height: int, width: int):
-    remat = bool(getattr(config.model, "remat", False))
-    depth_net, pose_net = DepthNet(encoder=config.model.encoder, remat=remat), PoseNet(remat=remat)
+    depth_net, pose_net = DepthNet(encoder=config.model.encoder), PoseNet()
     x = jax.ShapeDtypeStruct((1, height, width, 3), jnp.float32)
     dv = init_variables(depth_net, seed, x, train=False)
     pv = init_variables(pose_net, seed + 1, x, x, train=False)

@@ -295,25 +295,3 @@ def test_activations_and_normalize():
     img = jnp.full((1, 2, 2, 3), 0.5)
     expected = (0.5 - np.array(layers.IMAGENET_MEAN)) / np.array(layers.IMAGENET_STD)
     np.testing.assert_allclose(normalize_image(img)[0, 0, 0], expected, rtol=1e-6)
-
-
-def test_remat_keeps_variables_outputs_and_gradients():
-    """`remat=True` (the trainer's memory switch) only changes what the backward pass stores.
-    DepthNet covers both mechanisms (`layers.maybe_remat` in MPViT, as in PoseNet; `nn.remat` in EFAF)."""
-    x = jax.random.uniform(jax.random.PRNGKey(3), (2, 64, 64, 3))
-    plain, remat = DepthNet(encoder="mpvit_micro"), DepthNet(encoder="mpvit_micro", remat=True)
-    variables = init_variables(plain, 0, jax.ShapeDtypeStruct(x.shape, x.dtype))
-    remat_shapes = jax.eval_shape(remat.init, jax.random.PRNGKey(0), x)
-    assert jax.tree.structure(remat_shapes) == jax.tree.structure(variables)
-
-    def loss(params, module):
-        out, updates = module.apply({"params": params, "batch_stats": variables["batch_stats"]}, x,
-                                    train=True, mutable=["batch_stats"])
-        return jnp.mean(out ** 2), updates
-
-    grad = jax.jit(jax.value_and_grad(loss, has_aux=True), static_argnums=1)
-    (l0, u0), g0 = grad(variables["params"], plain)
-    (l1, u1), g1 = grad(variables["params"], remat)
-    np.testing.assert_allclose(l1, l0, rtol=1e-6)
-    for a, b in zip(jax.tree.leaves((g1, u1)), jax.tree.leaves((g0, u0))):
-        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-7)

@@ -19,14 +19,12 @@ class DepthNet(nn.Module):
     """
 
     encoder: str = "mpvit_tiny"
-    remat: bool = False  # rematerialise encoder stages and decoder blocks (training memory only)
 
     @nn.compact
     def _nets(self) -> tuple[MPViT, EFAFDecoder]:
         # One compact method owns both sub-networks, so that encode / decode / __call__ share them
         # and the field `encoder` (a config name) can coexist with the sub-module named "encoder".
-        return (MPViT(encoder_config(self.encoder), remat=self.remat, name="encoder"),
-                EFAFDecoder(remat=self.remat, name="decoder"))
+        return MPViT(encoder_config(self.encoder), name="encoder"), EFAFDecoder(name="decoder")
 
     def encode(self, x: jax.Array, train: bool = False) -> list[jax.Array]:
         """The 5 encoder features (strides 2, 4, 8, 16, 32), NHWC."""

@@ -67,23 +67,21 @@ class EFAFDecoder(nn.Module):
     """5 encoder features (strides 2..32) → disparity logits (B, H, W, 1) at input resolution."""
 
     channels: tuple[int, ...] = DECODER_CHANNELS
-    remat: bool = False  # recompute SCE blocks and fusion convs in the backward pass (less memory)
 
     @nn.compact
     def __call__(self, features: Sequence[jax.Array], train: bool = False) -> jax.Array:
         del train  # no BatchNorm or dropout in the decoder
         if len(features) != 5:
             raise ValueError(f"EFAFDecoder expects 5 encoder features, got {len(features)}")
-        sce, upconv = (nn.remat(m) if self.remat else m for m in (SCE, UpConv))
         x = features[4]
         for cnt in range(5):
             width = self.channels[4 - cnt]
             x = Conv1x1ELU(width, name=f"deconvs_{cnt}")(x)
-            x = sce(name=f"localattentions_{cnt}")(layers.upsample2x_bilinear(x))
+            x = SCE(name=f"localattentions_{cnt}")(layers.upsample2x_bilinear(x))
             if cnt < 4:
-                skip = sce(name=f"globalattentions_{cnt}")(features[3 - cnt])
+                skip = SCE(name=f"globalattentions_{cnt}")(features[3 - cnt])
                 x = jnp.concatenate([x, skip], axis=-1)
-            x = upconv(width, name=f"upconvs3_{cnt}")(x)
+            x = UpConv(width, name=f"upconvs3_{cnt}")(x)
         return ConvBlock3x3(1, activate=False, name="dispconvs_0")(x)
 
 

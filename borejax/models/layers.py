@@ -215,12 +215,6 @@ class ConvBN(nn.Module):
         return self.act(x) if self.act is not None else x
 
 
-def maybe_remat(module: type[nn.Module], remat: bool) -> type[nn.Module]:
-    """`module` rematerialised (activations recomputed in the backward pass) when `remat`; its
-    `__call__(x, train)` keeps `train` static. Variable names are unchanged either way."""
-    return nn.remat(module, static_argnums=(2,)) if remat else module
-
-
 def concat_channels(xs: Sequence[jax.Array]) -> jax.Array:
     return jnp.concatenate(list(xs), axis=-1)
 

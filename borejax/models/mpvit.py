@@ -217,23 +217,19 @@ class MPViT(nn.Module):
     """MPViT returning 5 NHWC features at strides 2, 4, 8, 16, 32 (channels `config.feature_channels`)."""
 
     config: MPViTConfig = MPViTConfig()
-    # Recompute each stem conv, patch embedding and stage in the backward pass instead of keeping
-    # their activations (same outputs and variables; less memory, about a third more compute).
-    remat: bool = False
 
     @nn.compact
     def __call__(self, x: jax.Array, train: bool = False) -> list[jax.Array]:
         layers.check_multiple_of_32(x, "MPViT")
         cfg = self.config
         dims = cfg.embed_dims
-        conv_bn, embed, stage = (layers.maybe_remat(m, self.remat) for m in (ConvBN, PatchEmbedStage, MHCAStage))
-        x = conv_bn(dims[0] // 2, 3, stride=2, padding=1, act=hardswish, name="stem_0")(x, train)
-        x = conv_bn(dims[0], 3, stride=1, padding=1, act=hardswish, name="stem_1")(x, train)
+        x = ConvBN(dims[0] // 2, 3, stride=2, padding=1, act=hardswish, name="stem_0")(x, train)
+        x = ConvBN(dims[0], 3, stride=1, padding=1, act=hardswish, name="stem_1")(x, train)
         features = [x]
         n = len(dims)
         for i in range(n):
-            att_inputs = embed(dims[i], cfg.num_path[i], name=f"patch_embed_stages_{i}")(x, train)
-            x = stage(dims[min(i + 1, n - 1)], cfg.num_layers[i], cfg.num_heads, cfg.mlp_ratio,
-                      cfg.num_path[i], cfg.crpe_window, name=f"mhca_stages_{i}")(att_inputs, train)
+            att_inputs = PatchEmbedStage(dims[i], cfg.num_path[i], name=f"patch_embed_stages_{i}")(x, train)
+            x = MHCAStage(dims[min(i + 1, n - 1)], cfg.num_layers[i], cfg.num_heads, cfg.mlp_ratio,
+                          cfg.num_path[i], cfg.crpe_window, name=f"mhca_stages_{i}")(att_inputs, train)
             features.append(x)
         return features

@@ -32,18 +32,15 @@ class BasicBlock(nn.Module):
 class ResNet18(nn.Module):
     """torchvision's ResNet18 trunk (names `conv1`, `bn1`, `layerK_B`); returns the 5 feature maps."""
 
-    remat: bool = False  # recompute each residual block in the backward pass (less memory)
-
     @nn.compact
     def __call__(self, x: jax.Array, train: bool = False) -> list[jax.Array]:
         x = conv(64, 7, stride=2, use_bias=False, name="conv1")(x)
         x = relu(batch_norm(train, name="bn1")(x))
         features = [x]
         x = nn.max_pool(x, (3, 3), strides=(2, 2), padding=((1, 1), (1, 1)))
-        block = layers.maybe_remat(BasicBlock, self.remat)
         for k, (width, stride) in enumerate(((64, 1), (128, 2), (256, 2), (512, 2)), start=1):
-            x = block(width, stride, name=f"layer{k}_0")(x, train)
-            x = block(width, 1, name=f"layer{k}_1")(x, train)
+            x = BasicBlock(width, stride, name=f"layer{k}_0")(x, train)
+            x = BasicBlock(width, 1, name=f"layer{k}_1")(x, train)
             features.append(x)
         return features
 
@@ -51,11 +48,9 @@ class ResNet18(nn.Module):
 class ResnetEncoder(nn.Module):
     """The PyTorch `ResnetEncoder` wrapper (key prefix `encoder.encoder.`); input is used as given."""
 
-    remat: bool = False
-
     @nn.compact
     def __call__(self, x: jax.Array, train: bool = False) -> list[jax.Array]:
-        return ResNet18(remat=self.remat, name="encoder")(x, train)
+        return ResNet18(name="encoder")(x, train)
 
 
 class PoseDecoder(nn.Module):
@@ -73,14 +68,12 @@ class PoseNet(nn.Module):
     """(img_tgt, img_ref), each (B, H, W, 3) normalised → pose (B, 6) = (tx, ty, tz, rx, ry, rz),
     target→reference."""
 
-    remat: bool = False  # rematerialise the ResNet blocks (training memory only)
-
     @nn.compact
     def __call__(self, img_tgt: jax.Array, img_ref: jax.Array, train: bool = False) -> jax.Array:
         layers.check_multiple_of_32(img_tgt, "PoseNet")
         if img_ref.shape != img_tgt.shape:
             raise ValueError(f"PoseNet: img_tgt {tuple(img_tgt.shape)} and img_ref {tuple(img_ref.shape)} differ")
         x = jnp.concatenate([img_tgt, img_ref], axis=-1)
-        feature = ResnetEncoder(remat=self.remat, name="encoder")(x, train)[-1]
+        feature = ResnetEncoder(name="encoder")(x, train)[-1]
         pose_map = PoseDecoder(name="decoder")(feature)
         return POSE_SCALE * jnp.mean(pose_map, axis=(1, 2))

@@ -22,7 +22,6 @@ COLUMNS = [
     ("size", "input HxW"),
     ("batch", "batch"),
     ("xla_flags", "XLA_FLAGS"),
-    ("remat", "remat"),
     ("median_s", "median s/step"),
     ("min_s", "min s/step"),
     ("images_per_s", "target images/s"),
@@ -42,12 +41,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--xla-flags", action="append", default=None, metavar="FLAGS",
                         help="an XLA_FLAGS set to compare (repeat the option; one subprocess each; "
                              "default: the environment's). Write --xla-flags=... for values starting with --")
-    parser.add_argument("--remat", action="store_true",
-                        help="rematerialise network blocks (config field model.remat) to save memory")
     parser.add_argument("--one", default=None, help=argparse.SUPPRESS)  # internal: one measurement in this process
 
 
-def measure(size: str, batch: int, iters: int, encoder: str, remat: bool = False) -> dict:
+def measure(size: str, batch: int, iters: int, encoder: str) -> dict:
     """One measurement in this process: build, compile and time the step."""
     import jax
     import numpy as np
@@ -63,7 +60,7 @@ def measure(size: str, batch: int, iters: int, encoder: str, remat: bool = False
             pass
         class optim:
             b1, b2 = 0.9, 0.999
-    Cfg.model.encoder, Cfg.model.init_depth, Cfg.model.init_pose, Cfg.model.remat = encoder, "", "", remat
+    Cfg.model.encoder, Cfg.model.init_depth, Cfg.model.init_pose = encoder, "", ""
 
     key = jax.random.PRNGKey(0)
     depth_net, pose_net, params, stats = train.init_depth_pose(Cfg, 0, h, w)
@@ -103,7 +100,7 @@ def measure(size: str, batch: int, iters: int, encoder: str, remat: bool = False
 
 def run(args) -> dict:
     if args.one:
-        print("RESULT " + json.dumps(measure(args.one, args.batch, args.iters, args.encoder, args.remat)), flush=True)
+        print("RESULT " + json.dumps(measure(args.one, args.batch, args.iters, args.encoder)), flush=True)
         sys.exit(0)
     iters = 1 if args.quick else args.iters
     sizes = ["64x96"] if args.quick else args.sizes.split(",")
@@ -113,7 +110,7 @@ def run(args) -> dict:
         for size in sizes:
             env = dict(os.environ, XLA_FLAGS=flags)
             cmd = [sys.executable, os.path.join(os.path.dirname(os.path.dirname(__file__)), "bench.py"), "train",
-                   "--one", size, "--batch", str(args.batch), "--iters", str(iters), "--encoder", args.encoder] + (["--remat"] if args.remat else [])
+                   "--one", size, "--batch", str(args.batch), "--iters", str(iters), "--encoder", args.encoder]
             res = subprocess.run(cmd, env=env, capture_output=True, text=True)
             line = [x for x in res.stdout.splitlines() if x.startswith("RESULT ")]
             if res.returncode != 0 or not line:
@@ -122,7 +119,6 @@ def run(args) -> dict:
                 raise SystemExit(f"bench train: {size} with XLA_FLAGS={flags!r} failed ({why}):\n{res.stderr[-3000:]}")
             row = json.loads(line[-1][len("RESULT "):])
             row["xla_flags"] = flags or "(none)"
-            row["remat"] = args.remat
             rows.append(row)
     notes = ["Each row is a fresh process: compile time is a cold compile (no persistent cache).",
              "PyTorch reference measured on this machine kind (issue 6): about 10.5 s/step at 256x320 and "
