@@ -174,6 +174,36 @@ def test_iterate_workers_and_resume(root):
     it.close()
 
 
+class _DyingLoader(TrainLoader):
+    """Its worker process exits while loading batch 2 (what the kernel's OOM killer does)."""
+
+    def batch(self, step):
+        if step == 2:
+            os._exit(3)
+        return super().batch(step)
+
+
+class _StallingLoader(TrainLoader):
+    def batch(self, step):
+        if step == 1:
+            import time
+
+            time.sleep(30)
+        return super().batch(step)
+
+
+def test_iterate_reports_dead_or_stalled_worker(root):
+    args = dict(height=NET_H, width=NET_W, batch_size=4, seed=0, num_workers=2)
+    with pytest.raises(DataError, match="worker process died while loading batch"):
+        list(_DyingLoader(root, **args).iterate(0, 4))
+    import time
+
+    t0 = time.monotonic()
+    with pytest.raises(DataError, match="batch 1 not ready after 2 s"):
+        list(_StallingLoader(root, worker_timeout=2, **args).iterate(0, 4))
+    assert time.monotonic() - t0 < 20  # the stalled worker is stopped, not waited for
+
+
 def test_eval_batches_val_and_test(root):
     val = list(eval_batches(root, "val", height=NET_H, width=NET_W, batch_size=4))
     assert [len(b["name"]) for b in val] == [4, 2] and val[0]["name"][0] == "scene_003/000000"

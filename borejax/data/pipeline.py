@@ -28,6 +28,8 @@ from __future__ import annotations
 
 import collections
 import multiprocessing
+from concurrent import futures
+from concurrent.futures.process import BrokenProcessPool
 import pathlib
 from typing import Iterator
 
@@ -41,12 +43,16 @@ IGNORE_LABEL = 255
 
 
 class TrainLoader:
-    """Deterministic, resumable, sharded training batches from `root/training/<split>.txt` scenes."""
+    """Deterministic, resumable, sharded training batches from `root/training/<split>.txt` scenes.
+
+    With `num_workers` > 0, `iterate` loads batches in spawned worker processes; a worker that dies,
+    or a batch not ready within `worker_timeout` seconds, raises a DataError naming the batch."""
 
     def __init__(self, root, *, height: int, width: int, batch_size: int, seed: int, frame_k: int = 1,
                  num_refs: int = 2, pseudo_dir: str | None = folders.PSEUDO_DIR, with_labels: bool = False,
                  augment: bool = True, num_workers: int = 2, shard_index: int = 0, shard_count: int = 1,
-                 split: str = "train", label_dir: str = folders.LABEL_DIR, prefetch: int | None = None):
+                 split: str = "train", label_dir: str = folders.LABEL_DIR, prefetch: int | None = None,
+                 worker_timeout: float = 600.0):
         if batch_size < 1 or shard_count < 1 or batch_size % shard_count:
             raise DataError(f"batch_size ({batch_size}) must be a positive multiple of shard_count ({shard_count})")
         if not 0 <= shard_index < shard_count:
@@ -62,6 +68,7 @@ class TrainLoader:
         self.shard_index, self.shard_count = int(shard_index), int(shard_count)
         self.local_batch_size = self.batch_size // self.shard_count
         self.prefetch = prefetch if prefetch is not None else max(2, 2 * self.num_workers)
+        self.worker_timeout = float(worker_timeout)
         self.scenes = folders.training_scenes(self.root, split, frame_k=frame_k, num_refs=num_refs,
                                               pseudo_dir=pseudo_dir, label_dir=label_dir if with_labels else None)
         self.samples = folders.frame_samples(self.scenes, frame_k, num_refs)
@@ -137,20 +144,39 @@ class TrainLoader:
                 yield self.batch(step)
                 step += 1
             return
-        pool = multiprocessing.get_context("spawn").Pool(self.num_workers, initializer=_worker_init, initargs=(self,))
+        # concurrent.futures rather than multiprocessing.Pool: when a worker process dies (killed
+        # for memory, a crash in a decoder) Pool silently replaces it and the lost batch is waited
+        # for forever; the executor reports a broken pool instead, and the timeout turns any other
+        # stall into an error that names the batch.
+        pool = futures.ProcessPoolExecutor(self.num_workers, mp_context=multiprocessing.get_context("spawn"),
+                                           initializer=_worker_init, initargs=(self,))
         try:
             pending: collections.deque = collections.deque()
             next_step = int(start_step)
             while True:
                 while len(pending) < self.prefetch and (stop_step is None or next_step < stop_step):
-                    pending.append(pool.apply_async(_worker_batch, (next_step,)))
+                    pending.append((next_step, pool.submit(_worker_batch, next_step)))
                     next_step += 1
                 if not pending:
                     return
-                yield pending.popleft().get()
+                step, future = pending.popleft()
+                try:
+                    batch = future.result(timeout=self.worker_timeout)
+                except futures.TimeoutError:
+                    raise DataError(f"data loader: batch {step} not ready after {self.worker_timeout:g} s from "
+                                    f"{self.num_workers} worker processes (stalled reading {self.root}?)") from None
+                except BrokenProcessPool as e:
+                    raise DataError(f"data loader: a worker process died while loading batch {step} from "
+                                    f"{self.root} (killed for memory? try fewer workers)") from e
+                yield batch
         finally:
-            pool.terminate()
-            pool.join()
+            # Stop the workers rather than wait for them: one may be the stalled one.
+            procs = list((getattr(pool, "_processes", None) or {}).values())  # public only from Python 3.14
+            pool.shutdown(wait=False, cancel_futures=True)
+            for proc in procs:
+                proc.terminate()
+            for proc in procs:
+                proc.join(10)
 
 
 _WORKER_LOADER: TrainLoader | None = None
