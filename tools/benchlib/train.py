@@ -116,7 +116,12 @@ def run(args) -> dict:
             if res.returncode != 0 or not line:
                 why = "killed by signal %d (out of memory?)" % -res.returncode if res.returncode < 0 else \
                     f"exit status {res.returncode}"
-                raise SystemExit(f"bench train: {size} with XLA_FLAGS={flags!r} failed ({why}):\n{res.stderr[-3000:]}")
+                # Keep the other rows: a size that does not fit in memory is a result too.
+                print(f"bench train: {size} with XLA_FLAGS={flags!r} failed ({why}):\n{res.stderr[-3000:]}",
+                      file=sys.stderr, flush=True)
+                rows.append({"size": size, "batch": args.batch, "xla_flags": flags or "(none)",
+                             "median_s": f"failed: {why}"})
+                continue
             row = json.loads(line[-1][len("RESULT "):])
             row["xla_flags"] = flags or "(none)"
             rows.append(row)
