@@ -4,6 +4,7 @@ import os
 import pathlib
 import subprocess
 import sys
+import time
 
 import cv2
 import numpy as np
@@ -186,8 +187,6 @@ class _DyingLoader(TrainLoader):
 class _StallingLoader(TrainLoader):
     def batch(self, step):
         if step == 1:
-            import time
-
             time.sleep(30)
         return super().batch(step)
 
@@ -196,8 +195,6 @@ def test_iterate_reports_dead_or_stalled_worker(root):
     args = dict(height=NET_H, width=NET_W, batch_size=4, seed=0, num_workers=2)
     with pytest.raises(DataError, match="worker process died while loading batch"):
         list(_DyingLoader(root, **args).iterate(0, 4))
-    import time
-
     t0 = time.monotonic()
     with pytest.raises(DataError, match="batch 1 not ready after 2 s"):
         list(_StallingLoader(root, worker_timeout=2, **args).iterate(0, 4))

@@ -28,9 +28,9 @@ from __future__ import annotations
 
 import collections
 import multiprocessing
+import pathlib
 from concurrent import futures
 from concurrent.futures.process import BrokenProcessPool
-import pathlib
 from typing import Iterator
 
 import numpy as np
