@@ -17,6 +17,10 @@ import pytest
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 SMOKE = str(REPO / "configs" / "smoke.py")
+# Module-scoped fixtures are built once per xdist worker: the tests sharing the smoke run (or the
+# 4-device run) stay on one worker (pyproject's --dist loadgroup), else each worker trains it again.
+SMOKE_GROUP = pytest.mark.xdist_group("train_smoke")
+DEVICES_GROUP = pytest.mark.xdist_group("train_devices")
 
 
 def _env(tmp_cache: pathlib.Path, data_dir: pathlib.Path) -> dict:
@@ -58,6 +62,7 @@ def _final_params(workdir: pathlib.Path) -> list[np.ndarray]:
     return [np.asarray(x) for x in jax.tree_util.tree_leaves((v, p))]
 
 
+@SMOKE_GROUP
 def test_smoke_trains_all_stages_and_writes_outputs(smoke_run):
     assert smoke_run["rc"] == 0
     wd = smoke_run["workdir"]
@@ -82,6 +87,7 @@ def test_smoke_trains_all_stages_and_writes_outputs(smoke_run):
     assert (wd / "export" / "depthnet").is_dir() and (wd / "export" / "posenet").is_dir()
 
 
+@SMOKE_GROUP
 def test_finished_run_started_again_exits_without_training(smoke_run, capsys):
     from borejax import train
 
@@ -97,6 +103,7 @@ def test_finished_run_started_again_exits_without_training(smoke_run, capsys):
         np.testing.assert_array_equal(a, b)
 
 
+@SMOKE_GROUP
 def test_kill9_then_resume_matches_uninterrupted(smoke_run, shared, tmp_path):
     """Kill the real CLI with SIGKILL once stage 1 has checkpointed, resume, compare to the
     uninterrupted in-process run."""
@@ -185,6 +192,7 @@ def four_devices(shared, worker_script):
     return _result(res.stdout)
 
 
+@DEVICES_GROUP
 def test_four_cpu_devices_equal_one_device(four_devices):
     assert four_devices["n"] == 4
     one, four = np.asarray(four_devices["one"]), np.asarray(four_devices["all"])
@@ -192,6 +200,7 @@ def test_four_cpu_devices_equal_one_device(four_devices):
     np.testing.assert_allclose(four, one, rtol=1e-5, atol=1e-6)
 
 
+@DEVICES_GROUP
 def test_two_processes_with_jax_distributed_agree(shared, worker_script, four_devices):
     import portpicker
 
