@@ -111,34 +111,44 @@ class ConvRelPosEnc(nn.Module):
 
     @nn.compact
     def __call__(self, q: jax.Array, v: jax.Array) -> jax.Array:
-        # q, v: (B, H, W, heads, Ch); channel index head·Ch + c, as the official rearrange.
-        b, h, w, heads, ch = v.shape
-        v_img = v.reshape(b, h, w, heads * ch)
+        # q, v: (B, H, W, C) with channel index head·Ch + c, as the official rearrange.
+        ch = v.shape[-1] // self.num_heads
         outs, start = [], 0
         for k, (win, split) in enumerate(self.window):
             width = split * ch
-            part = v_img[..., start:start + width]
+            part = v[..., start:start + width]
             outs.append(conv(width, win, groups=width, name=f"conv_list_{k}")(part))
             start += width
-        conv_v = jnp.concatenate(outs, axis=-1).reshape(b, h, w, heads, ch)
-        return q * conv_v
+        return q * jnp.concatenate(outs, axis=-1)
+
+
+def _head_block_mask(channels: int, heads: int, scale: float) -> jax.Array:
+    """(C, C) constant: `scale` where row and column are in the same head, else 0."""
+    head = jnp.arange(channels) // (channels // heads)
+    return jnp.where(head[:, None] == head[None, :], jnp.float32(scale), jnp.float32(0))
 
 
 class FactorAttConvRelPosEnc(nn.Module):
-    """Factorised attention Q·(softmax_N(K)ᵀ·V)·head_dim^-0.5 plus the conv relative position term."""
+    """Factorised attention Q·(softmax_N(K)ᵀ·V)·head_dim^-0.5 plus the conv relative position term.
+
+    The per-head products are written over all C channels at once, with the cross-head entries
+    of softmax(K)ᵀ·V zeroed by a constant mask: the same sums (the masked terms are exact zeros),
+    but no (heads, tokens) transposes, so the exported graph is two plain MatMuls per layer.
+    """
 
     num_heads: int
 
     @nn.compact
     def __call__(self, x: jax.Array, crpe: nn.Module) -> jax.Array:
         b, h, w, c = x.shape
-        heads = self.num_heads
-        qkv = nn.Dense(3 * c, name="qkv")(x).reshape(b, h, w, 3, heads, c // heads)
-        q, k, v = qkv[..., 0, :, :], qkv[..., 1, :, :], qkv[..., 2, :, :]
-        k_softmax = jax.nn.softmax(k, axis=(1, 2))  # over all tokens
-        k_t_v = jnp.einsum("bxyhk,bxyhv->bhkv", k_softmax, v)
-        factor_att = jnp.einsum("bxyhk,bhkv->bxyhv", q, k_t_v)
-        out = (c // heads) ** -0.5 * factor_att + crpe(q, v)
+        qkv = nn.Dense(3 * c, name="qkv")(x)
+        # Channel order of qkv is (q/k/v, head, c): three contiguous thirds.
+        q, k, v = jnp.split(qkv.reshape(b, h * w, 3 * c), 3, axis=-1)  # (B, N, C) each
+        k_softmax = jax.nn.softmax(k, axis=1)  # over all tokens, per channel
+        k_t_v = jnp.einsum("bnk,bnv->bkv", k_softmax, v)
+        k_t_v = k_t_v * _head_block_mask(c, self.num_heads, (c // self.num_heads) ** -0.5)
+        factor_att = jnp.einsum("bnk,bkv->bnv", q, k_t_v)
+        out = factor_att + crpe(q.reshape(b, h, w, c), v.reshape(b, h, w, c)).reshape(b, h * w, c)
         return nn.Dense(c, name="proj")(out.reshape(b, h, w, c))
 
 
