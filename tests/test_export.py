@@ -142,6 +142,10 @@ def test_dynamic_batch_export_matches_jax(dynamic_export):
     assert _dims(m.graph.output[0])[0] == _dims(m.graph.input[0])[0]
     assert bx_onnx.check_tensorrt_compat(m) == []
     assert [o.version for o in m.opset_import if o.domain in ("", "ai.onnx")] == [17]
+    # No run-time shape arithmetic is left, so the decoder's patterns fused as in a static graph.
+    ops = graph_opt.op_counts(m)
+    assert not {"Shape", "Range", "Squeeze", "Unsqueeze"} & set(ops), ops
+    assert ops["Resize"] == 5 and ops["Pad"] == 6 and ops["Gather"] == 9, ops
     variables, _ = checkpoint.load_variables(ckpt)
     rng = np.random.default_rng(7)
     image = rng.uniform(0, 1, (BATCH, 3, H, W)).astype(np.float32)
@@ -279,3 +283,15 @@ def test_upsample_pad_layernorm_gelu_softmax_rewrites_are_exact():
     softmax = next(n for n in opt.graph.node if n.op_type == "Softmax")
     assert softmax.attribute[0].i == 3  # the token axis, moved last
     assert bx_onnx.check_tensorrt_compat(opt) == []
+    # With a symbolic batch the same rewrites apply once the run-time shape arithmetic is resolved
+    # (reshape targets get -1 for the batch), and the batch stays free.
+    dyn = graph_opt.optimize(bx_onnx.trace_onnx(fn, image.shape, dynamic_batch=True, optimize=False))
+    dyn_ops = graph_opt.op_counts(dyn)
+    assert "Shape" not in dyn_ops and "Range" not in dyn_ops, dyn_ops
+    assert all(dyn_ops.get(k) == ops[k] for k in ("Resize", "Pad", "LayerNormalization", "MatMul", "Softmax"))
+    assert any(-1 in onnx.numpy_helper.to_array(t).tolist() for t in dyn.graph.initializer
+               if t.data_type == onnx.TensorProto.INT64 and len(t.dims) == 1)
+    images = np.random.default_rng(4).standard_normal((3, *image.shape[1:])).astype(np.float32)
+    got = bx_onnx.run_onnx(dyn, images)
+    ref3 = np.asarray(fn(images))
+    assert np.abs(got - ref3).max() < 1e-5 * np.abs(ref3).max()

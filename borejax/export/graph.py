@@ -26,6 +26,8 @@ BatchNorm weights, fused LayerNormalization / GELU kernels, one 2-D Resize for t
   become one Transpose, and a Softmax followed by a Transpose runs on the last axis.
 - ``explicit_conv_pads``: ``auto_pad`` → explicit ``pads`` (what every parser handles the same way).
 - ``eliminate_dead``: drop Identity nodes, unused nodes and initializers.
+- ``resolve_batch_shapes`` (symbolic batch only): shape values computed at run time from ``Shape``
+  become constants (or -1 / INT64_MAX where they follow the batch), read off ONNX Runtime runs.
 
 ``optimize(model)`` runs them to a fixed point.
 """
@@ -55,6 +57,7 @@ __all__ = [
     "canonical_gelu",
     "explicit_conv_pads",
     "eliminate_dead",
+    "resolve_batch_shapes",
     "op_counts",
 ]
 
@@ -819,12 +822,17 @@ def fuse_resize_and_pad(model: onnx.ModelProto) -> bool:
         out_shape = shapes.get(out)
         allowed = _UPSAMPLE_OPS if anchor.op_type == "Reshape" else _PAD_OPS
         region = _collect_region(out, allowed, producer, inits)
-        if region is None or out_shape is None or any(d is None for d in out_shape):
+        if region is None or out_shape is None:
             continue
         nodes_by_id, leaf = region
         in_shape = shapes.get(leaf)
-        if in_shape is None or len(in_shape) != len(out_shape) or any(d is None for d in in_shape):
+        if in_shape is None or len(in_shape) != len(out_shape):
             continue
+        # A symbolic dimension (the batch) must be one in both and is checked at size 2.
+        if any((a is None) != (b is None) for a, b in zip(in_shape, out_shape)):
+            continue
+        in_shape = [2 if d is None else d for d in in_shape]
+        out_shape = [2 if d is None else d for d in out_shape]
         if any(id(n) in dead for n in nodes_by_id.values()):
             continue
         # Every intermediate value must stay inside the region.
@@ -1300,15 +1308,100 @@ def eliminate_dead(model: onnx.ModelProto) -> bool:
     return changed
 
 
-def optimize(model: onnx.ModelProto, max_rounds: int = 20, *, expand_multiplier: bool = True) -> onnx.ModelProto:
-    """All passes above to a fixed point, on a copy; value_info is re-inferred at the end."""
-    out = onnx.ModelProto()
-    out.CopyFrom(model)
-    # jax2onnx's value_info and even its declared output shapes can be stale (it cancels layout
-    # Transposes after recording NHWC shapes), so shapes are re-inferred from the graph itself.
-    del out.graph.value_info[:]
-    for o in out.graph.output:
-        o.type.tensor_type.ClearField("shape")
+def _batch_symbolic_input(graph: onnx.GraphProto) -> onnx.ValueInfoProto | None:
+    """The single graph input if its first dimension is symbolic and the others static."""
+    if len(graph.input) != 1:
+        return None
+    tt = graph.input[0].type.tensor_type
+    dims = list(tt.shape.dim)
+    if tt.elem_type != onnx.TensorProto.FLOAT or not dims or dims[0].HasField("dim_value"):
+        return None
+    if not all(d.HasField("dim_value") for d in dims[1:]):
+        return None
+    return graph.input[0]
+
+
+def resolve_batch_shapes(model: onnx.ModelProto, batches: tuple[int, ...] = (1, 2, 3)) -> bool:
+    """With a symbolic batch only, jax2onnx computes every reshape target, slice end and upsampling
+    index from ``Shape`` at run time. Where such a value does not depend on the batch it becomes a
+    constant; a ``Reshape`` target whose one batch-dependent entry is batch·k gets -1 there, and a
+    batch-dependent ``Slice`` end that is always the full extent gets INT64_MAX. The values are
+    read by running the graph in ONNX Runtime at each of ``batches`` (exact: the graph computes the
+    same numbers, only no longer from ``Shape``). The other passes then fold the dead chains and
+    can match the upsampling and padding patterns as in a static graph."""
+    g = model.graph
+    inp = _batch_symbolic_input(g)
+    if inp is None:
+        return False
+    inits = {t.name for t in g.initializer}
+    derived: set[str] = set()
+    for n in g.node:  # topological order
+        ins = [i for i in n.input if i]
+        if n.op_type == "Shape" or (ins and all(i in derived or i in inits for i in ins)
+                                    and any(i in derived for i in ins)):
+            derived.update(n.output)
+    uses = [(n, k, name) for n in g.node if not all(o in derived for o in n.output)
+            for k, name in enumerate(n.input) if name in derived]
+    if not uses:
+        return False
+    probe = onnx.ModelProto()
+    probe.CopyFrom(model)
+    elem = {vi.name: vi.type.tensor_type.elem_type
+            for vi in onnx.shape_inference.infer_shapes(probe, strict_mode=False).graph.value_info}
+    wanted = sorted({name for _, _, name in uses})
+    data_shape = {}  # Slice data input → name of a probe Shape of it
+    for n, k, _ in uses:
+        if n.op_type == "Slice" and k == 2 and n.input[0] not in data_shape:
+            data_shape[n.input[0]] = f"__probe_shape_{len(data_shape)}"
+            probe.graph.node.append(helper.make_node("Shape", [n.input[0]], [data_shape[n.input[0]]]))
+    fetch = wanted + list(data_shape.values())
+    for name in fetch:
+        probe.graph.output.append(helper.make_tensor_value_info(
+            name, elem.get(name, onnx.TensorProto.INT64), None))
+    import onnxruntime as ort
+
+    so = ort.SessionOptions()
+    so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_DISABLE_ALL
+    sess = ort.InferenceSession(probe.SerializeToString(), so, providers=["CPUExecutionProvider"])
+    rest = [d.dim_value for d in inp.type.tensor_type.shape.dim[1:]]
+    rng = np.random.default_rng(0)
+    runs = []
+    for b in batches:
+        vals = sess.run(fetch, {inp.name: rng.uniform(0, 1, [b, *rest]).astype(np.float32)})
+        runs.append(dict(zip(fetch, vals)))
+    consts = _consts(g)
+    changed = False
+    for n, k, name in uses:
+        vals = [r[name] for r in runs]
+        value = None
+        if all(v.shape == vals[0].shape and np.array_equal(v, vals[0]) for v in vals[1:]):
+            value = vals[0]
+        elif vals[0].ndim == 1 and all(v.shape == vals[0].shape for v in vals) and vals[0].dtype == np.int64:
+            diff = [p for p in range(vals[0].size) if any(v[p] != vals[0][p] for v in vals)]
+            if n.op_type == "Reshape" and k == 1 and len(diff) == 1 and -1 not in vals[0] and 0 not in vals[0]:
+                p = diff[0]
+                if all(v[p] == b * vals[0][p] for v, b in zip(vals, batches)):
+                    value = vals[0].copy()
+                    value[p] = -1
+            elif n.op_type == "Slice" and k == 2:
+                axes = consts.get(n.input[3]) if len(n.input) > 3 and n.input[3] else np.arange(vals[0].size)
+                steps = consts.get(n.input[4]) if len(n.input) > 4 and n.input[4] else np.ones(vals[0].size, np.int64)
+                if axes is not None and steps is not None and all(steps[p] > 0 for p in diff):
+                    full = all(v[p] >= r[data_shape[n.input[0]]][axes[p]] for p in diff
+                               for v, r in zip(vals, runs))
+                    if full:
+                        value = vals[0].copy()
+                        value[diff] = np.iinfo(np.int64).max
+        if value is None:
+            continue
+        const = _unique(g, name + "_static")
+        _set_initializer(g, const, np.asarray(value))
+        n.input[k] = const
+        changed = True
+    return changed
+
+
+def _fixed_point(out: onnx.ModelProto, max_rounds: int) -> None:
     for _ in range(max_rounds):
         changed = fold_constants(out)
         changed |= fuse_hardswish(out)
@@ -1324,6 +1417,20 @@ def optimize(model: onnx.ModelProto, max_rounds: int = 20, *, expand_multiplier:
         changed |= eliminate_dead(out)
         if not changed:
             break
+
+
+def optimize(model: onnx.ModelProto, max_rounds: int = 20, *, expand_multiplier: bool = True) -> onnx.ModelProto:
+    """All passes above to a fixed point, on a copy; value_info is re-inferred at the end."""
+    out = onnx.ModelProto()
+    out.CopyFrom(model)
+    # jax2onnx's value_info and even its declared output shapes can be stale (it cancels layout
+    # Transposes after recording NHWC shapes), so shapes are re-inferred from the graph itself.
+    del out.graph.value_info[:]
+    for o in out.graph.output:
+        o.type.tensor_type.ClearField("shape")
+    _fixed_point(out, max_rounds)
+    if resolve_batch_shapes(out):
+        _fixed_point(out, max_rounds)
     explicit_conv_pads(out)
     if expand_multiplier:
         expand_channel_multiplier(out)
