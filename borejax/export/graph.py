@@ -1362,13 +1362,16 @@ def resolve_batch_shapes(model: onnx.ModelProto, batches: tuple[int, ...] = (1, 
 
     so = ort.SessionOptions()
     so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_DISABLE_ALL
-    sess = ort.InferenceSession(probe.SerializeToString(), so, providers=["CPUExecutionProvider"])
     rest = [d.dim_value for d in inp.type.tensor_type.shape.dim[1:]]
     rng = np.random.default_rng(0)
     runs = []
-    for b in batches:
-        vals = sess.run(fetch, {inp.name: rng.uniform(0, 1, [b, *rest]).astype(np.float32)})
-        runs.append(dict(zip(fetch, vals)))
+    try:
+        sess = ort.InferenceSession(probe.SerializeToString(), so, providers=["CPUExecutionProvider"])
+        for b in batches:
+            vals = sess.run(fetch, {inp.name: rng.uniform(0, 1, [b, *rest]).astype(np.float32)})
+            runs.append(dict(zip(fetch, vals)))
+    except Exception:  # noqa: BLE001 - a graph the probe cannot run keeps its shape ops
+        return False
     consts = _consts(g)
     changed = False
     for n, k, name in uses:
