@@ -148,8 +148,9 @@ class FactorAttConvRelPosEnc(nn.Module):
         k_t_v = jnp.einsum("bnk,bnv->bkv", k_softmax, v)
         k_t_v = k_t_v * _head_block_mask(c, self.num_heads, (c // self.num_heads) ** -0.5)
         factor_att = jnp.einsum("bnk,bkv->bnv", q, k_t_v)
-        out = factor_att + crpe(q.reshape(b, h, w, c), v.reshape(b, h, w, c)).reshape(b, h * w, c)
-        return nn.Dense(c, name="proj")(out.reshape(b, h, w, c))
+        image = (b, h, w, c)
+        out = factor_att.reshape(image) + crpe(q.reshape(image), v.reshape(image))
+        return nn.Dense(c, name="proj")(out)
 
 
 class Mlp(nn.Module):
