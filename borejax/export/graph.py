@@ -1358,15 +1358,13 @@ def resolve_batch_shapes(model: onnx.ModelProto, batches: tuple[int, ...] = (1, 
     for name in fetch:
         probe.graph.output.append(helper.make_tensor_value_info(
             name, elem.get(name, onnx.TensorProto.INT64), None))
-    import onnxruntime as ort
+    from borejax.export.onnx import ort_session  # imports this module: import on use
 
-    so = ort.SessionOptions()
-    so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_DISABLE_ALL
     rest = [d.dim_value for d in inp.type.tensor_type.shape.dim[1:]]
     rng = np.random.default_rng(0)
     runs = []
     try:
-        sess = ort.InferenceSession(probe.SerializeToString(), so, providers=["CPUExecutionProvider"])
+        sess = ort_session(probe, level="disable")
         for b in batches:
             vals = sess.run(fetch, {inp.name: rng.uniform(0, 1, [b, *rest]).astype(np.float32)})
             runs.append(dict(zip(fetch, vals)))
