@@ -8,6 +8,7 @@ batch through the CLI. The graph passes are tested on small graphs of their own.
 
 from __future__ import annotations
 
+import collections
 import importlib.util
 import json
 import pathlib
@@ -114,6 +115,12 @@ def test_static_export_is_opset17_trt_parseable_and_self_contained(golden_export
     assert ops["Erf"] == 32 and "Clip" not in ops
     # The decoder's literal upsampling / reflection padding became Resize / Pad (checked exact).
     assert ops["Resize"] == 5 and ops["Pad"] == 6  # 5 upconvs + the disparity conv
+    # Each of the 23 conv position encodings is one 7x7 depthwise Conv, not Slice/Conv/Concat per
+    # window (the golden parity above checks that the merged kernels are exact).
+    inits = {t.name: t for t in m.graph.initializer}
+    depthwise = collections.Counter(tuple(inits[n.input[1]].dims[2:]) for n in m.graph.node
+                                    if n.op_type == "Conv" and inits[n.input[1]].dims[1] == 1)
+    assert depthwise == {(7, 7): 23, (3, 3): 47} and "Slice" not in ops, (depthwise, ops)
     assert not list(path.parent.glob(".*")), "temporary files left behind"
 
 
