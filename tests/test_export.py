@@ -116,11 +116,12 @@ def test_static_export_is_opset17_trt_parseable_and_self_contained(golden_export
     # The decoder's literal upsampling / reflection padding became Resize / Pad (checked exact).
     assert ops["Resize"] == 5 and ops["Pad"] == 6  # 5 upconvs + the disparity conv
     # Each of the 23 conv position encodings is one 7x7 depthwise Conv, not Slice/Conv/Concat per
-    # window (the golden parity above checks that the merged kernels are exact).
+    # window, and each of the 9 SCE blocks two 3x3 ones (the golden parity above checks that the
+    # rearranged kernels are exact).
     inits = {t.name: t for t in m.graph.initializer}
     depthwise = collections.Counter(tuple(inits[n.input[1]].dims[2:]) for n in m.graph.node
                                     if n.op_type == "Conv" and inits[n.input[1]].dims[1] == 1)
-    assert depthwise == {(7, 7): 23, (3, 3): 47} and "Slice" not in ops, (depthwise, ops)
+    assert depthwise == {(7, 7): 23, (3, 3): 56} and "Slice" not in ops, (depthwise, ops)
     assert not list(path.parent.glob(".*")), "temporary files left behind"
 
 
@@ -152,7 +153,8 @@ def test_dynamic_batch_export_matches_jax(dynamic_export):
     # No run-time shape arithmetic is left, so the decoder's patterns fused as in a static graph.
     ops = graph_opt.op_counts(m)
     assert not {"Shape", "Range", "Squeeze", "Unsqueeze"} & set(ops), ops
-    assert ops["Resize"] == 5 and ops["Pad"] == 6 and ops["Gather"] == 9, ops
+    # and the SCE blocks need no channel Gather (their multiplier-2 convs are split in two).
+    assert ops["Resize"] == 5 and ops["Pad"] == 6 and "Gather" not in ops, ops
     variables, _ = checkpoint.load_variables(ckpt)
     rng = np.random.default_rng(7)
     image = rng.uniform(0, 1, (BATCH, 3, H, W)).astype(np.float32)

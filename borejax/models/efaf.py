@@ -26,9 +26,20 @@ class SCE(nn.Module):
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         c = x.shape[-1]
-        y = conv(2 * c, 3, groups=c, name="conv_0_0")(x)  # zero padding, channel multiplier 2
-        y = layers.gelu(conv(2 * c, 1, name="conv_0_1")(y))
-        return x + conv(c, 1, name="conv_1")(y)
+        if layers.use_shifted():
+            y = conv(2 * c, 3, groups=c, name="conv_0_0")(x)  # zero padding, channel multiplier 2
+            y = conv(2 * c, 1, name="conv_0_1")(y)
+        else:
+            # Grouped-conv path (ONNX export, GPU): the multiplier-2 depthwise conv as its even and
+            # odd output channels (two multiplier-1 depthwise convs of x), each through its rows
+            # of the 1x1 conv, summed. The same products; ONNX Runtime then needs no channel
+            # Gather (with a layout reorder on each side) and fuses the sum into the second Conv.
+            dw_k, dw_b = layers.ConvParams(2 * c, 3, name="conv_0_0")()
+            pw_k, pw_b = layers.ConvParams(2 * c, 1, 2 * c, name="conv_0_1")()
+            even = layers.grouped_conv(x, dw_k[..., 0::2], 1, groups=c) + dw_b[0::2]
+            odd = layers.grouped_conv(x, dw_k[..., 1::2], 1, groups=c) + dw_b[1::2]
+            y = (layers.grouped_conv(even, pw_k[:, :, 0::2], 0) + pw_b) + layers.grouped_conv(odd, pw_k[:, :, 1::2], 0)
+        return x + conv(c, 1, name="conv_1")(layers.gelu(y))
 
 
 class ConvBlock3x3(nn.Module):

@@ -147,6 +147,34 @@ class DepthwiseConv(nn.Module):
         return y
 
 
+class ConvParams(nn.Module):
+    """The variables of a conv (kernel (k, k, C_in / groups, F), bias (F,)), as nn.Conv /
+    `DepthwiseConv` / `PointwiseConv` create them, returned instead of applied: for layers that
+    rearrange a conv's kernel before using it (see `grouped_conv`)."""
+
+    features: int
+    kernel_size: int
+    in_features: int = 1
+
+    @nn.compact
+    def __call__(self) -> tuple[jax.Array, jax.Array]:
+        k = self.kernel_size
+        kernel = self.param("kernel", nn.initializers.lecun_normal(), (k, k, self.in_features, self.features),
+                            jnp.float32)
+        return kernel, self.param("bias", nn.initializers.zeros_init(), (self.features,), jnp.float32)
+
+
+def grouped_conv(x: jax.Array, kernel: jax.Array, padding: int, groups: int = 1) -> jax.Array:
+    """Stride-1 NHWC conv with an HWIO kernel, zero padding, `groups` feature groups (one ONNX Conv)."""
+    return jax.lax.conv_general_dilated(x, kernel, (1, 1), ((padding, padding), (padding, padding)),
+                                        dimension_numbers=("NHWC", "HWIO", "NHWC"), feature_group_count=groups)
+
+
+def use_shifted() -> bool:
+    """Whether depthwise and 1x1 convs run as shifted sums / matmuls here (see `depthwise_impl`)."""
+    return _use_shifted()
+
+
 class PointwiseConv(nn.Module):
     """1x1 conv (stride s, no padding) with nn.Conv's variables (`kernel` (1, 1, C, F), `bias`).
 

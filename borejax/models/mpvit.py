@@ -103,19 +103,6 @@ class ConvPosEnc(nn.Module):
         return x + conv(x.shape[-1], 3, groups=x.shape[-1], name="proj")(x)
 
 
-class _DepthwiseParams(nn.Module):
-    """The variables of a `layers.DepthwiseConv` (kernel (k, k, 1, F), bias (F,)), without the conv."""
-
-    features: int
-    kernel_size: int
-
-    @nn.compact
-    def __call__(self) -> tuple[jax.Array, jax.Array]:
-        k = self.kernel_size
-        kernel = self.param("kernel", nn.initializers.lecun_normal(), (k, k, 1, self.features), jnp.float32)
-        return kernel, self.param("bias", nn.initializers.zeros_init(), (self.features,), jnp.float32)
-
-
 class ConvRelPosEnc(nn.Module):
     """Depthwise convs over head splits of V (windows 3/5/7 over 2/3/3 heads), times Q.
 
@@ -132,17 +119,15 @@ class ConvRelPosEnc(nn.Module):
     def __call__(self, q: jax.Array, v: jax.Array) -> jax.Array:
         # q, v: (B, H, W, C) with channel index head·Ch + c, as the official rearrange.
         ch = v.shape[-1] // self.num_heads
-        if not layers._use_shifted():
+        if not layers.use_shifted():
             big = max(win for win, _ in self.window)
             kernels, biases = [], []
             for k, (win, split) in enumerate(self.window):
-                kernel, bias = _DepthwiseParams(split * ch, win, name=f"conv_list_{k}")()
+                kernel, bias = layers.ConvParams(split * ch, win, name=f"conv_list_{k}")()
                 d = (big - win) // 2
                 kernels.append(jnp.pad(kernel, ((d, d), (d, d), (0, 0), (0, 0))))
                 biases.append(bias)
-            y = jax.lax.conv_general_dilated(
-                v, jnp.concatenate(kernels, axis=-1), (1, 1), ((big // 2, big // 2),) * 2,
-                dimension_numbers=("NHWC", "HWIO", "NHWC"), feature_group_count=v.shape[-1])
+            y = layers.grouped_conv(v, jnp.concatenate(kernels, axis=-1), big // 2, groups=v.shape[-1])
             return q * (y + jnp.concatenate(biases))
         outs, start = [], 0
         for k, (win, split) in enumerate(self.window):
