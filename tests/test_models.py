@@ -273,16 +273,28 @@ def nhwc_to_nchw(a):
     return np.ascontiguousarray(np.transpose(a, (0, 3, 1, 2)))
 
 
-@pytest.mark.parametrize("kernel,stride,mult", [(3, 1, 1), (3, 2, 1), (7, 1, 1), (3, 1, 2)])
-def test_depthwise_impls_agree(kernel, stride, mult):
-    x = jax.random.normal(jax.random.PRNGKey(0), (2, 12, 10, 4))
+@pytest.mark.parametrize("kernel,stride,mult,size", [(3, 1, 1, (12, 10)), (3, 2, 1, (12, 10)), (3, 2, 1, (11, 9)),
+                                                     (7, 1, 1, (12, 10)), (5, 2, 1, (9, 12)), (3, 1, 2, (12, 10))])
+def test_depthwise_impls_agree(kernel, stride, mult, size):
+    """The shifted sum and its hand-written VJP against XLA's grouped conv and its autodiff."""
+    x = jax.random.normal(jax.random.PRNGKey(0), (2, *size, 4))
     conv = layers.DepthwiseConv(4 * mult, kernel, stride)
     variables = conv.init(jax.random.PRNGKey(1), x)
-    with layers.depthwise_impl("shifted"):
-        shifted = jax.jit(conv.apply)(variables, x)
-    with layers.depthwise_impl("conv"):
-        grouped = jax.jit(conv.apply)(variables, x)
-    np.testing.assert_allclose(shifted, grouped, atol=1e-5)
+    variables = jax.tree.map(lambda a: a + 0.1, variables)  # non-zero bias
+    ct = jax.random.normal(jax.random.PRNGKey(2), conv.apply(variables, x).shape)
+
+    def loss(v, x):
+        return jnp.sum(jnp.sin(conv.apply(v, x)) * ct)
+
+    out = {}
+    for impl in ("shifted", "conv"):
+        with layers.depthwise_impl(impl):
+            out[impl] = jax.jit(conv.apply)(variables, x), jax.jit(jax.grad(loss, (0, 1)))(variables, x)
+    (y_s, (gv_s, gx_s)), (y_c, (gv_c, gx_c)) = out["shifted"], out["conv"]
+    np.testing.assert_allclose(y_s, y_c, atol=1e-5)
+    np.testing.assert_allclose(gx_s, gx_c, atol=1e-5)
+    for a, b in zip(jax.tree.leaves(gv_s), jax.tree.leaves(gv_c)):
+        np.testing.assert_allclose(a, b, atol=1e-4, rtol=1e-5)
     with pytest.raises(ValueError, match="depthwise impl"):
         with layers.depthwise_impl("fft"):
             pass

@@ -7,6 +7,7 @@ reflection padding, exact GELU, Hardswish, and 2x bilinear upsampling with half-
 from __future__ import annotations
 
 import contextlib
+import functools
 import contextvars
 from typing import Callable, Iterator, Sequence
 
@@ -107,6 +108,73 @@ def _use_shifted() -> bool:
     return impl == "shifted" or (impl == "auto" and jax.default_backend() == "cpu")
 
 
+def _taps(xp: jax.Array, i: int, j: int, s: int, h_out: int, w_out: int) -> jax.Array:
+    """xp[:, i + s·a, j + s·b, :] for the (h_out, w_out) output positions (a, b)."""
+    return jax.lax.slice(xp, (0, i, j, 0), (xp.shape[0], i + s * (h_out - 1) + 1, j + s * (w_out - 1) + 1,
+                                           xp.shape[3]), (1, s, s, 1))
+
+
+def _shifted_sum(xp: jax.Array, w: jax.Array, s: int, h_out: int, w_out: int) -> jax.Array:
+    """Σ_ij taps(xp, i, j) · w[i, j]: a k x k depthwise correlation of the padded xp, (k, k, C) w."""
+    k = w.shape[0]
+    y = None
+    for i in range(k):
+        for j in range(k):
+            term = _taps(xp, i, j, s, h_out, w_out) * w[i, j]
+            y = term if y is None else y + term
+    return y
+
+
+def _pad_repeat(x: jax.Array, p: int, mult: int) -> jax.Array:
+    xp = jnp.pad(x, ((0, 0), (p, p), (p, p), (0, 0)))
+    return jnp.repeat(xp, mult, axis=-1) if mult > 1 else xp
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3, 4))
+def shifted_depthwise(x: jax.Array, kernel: jax.Array, k: int, s: int, p: int) -> jax.Array:
+    """Depthwise k x k conv (stride s, zero padding p, channel multiplier kernel.shape[-1] / C)
+    of NHWC x as a sum of k² shifted products: on XLA:CPU much faster than its grouped conv.
+
+    Its gradient is written out (custom VJP): the backward pass keeps only x and the kernel,
+    computes dx as one more shifted sum (the cotangent, dilated by s and padded, against the
+    flipped kernel) and each kernel tap's gradient as a matmul with a ones vector. With plain
+    autodiff of the sum, XLA:CPU holds k² products at once in slow major-axis reductions: the
+    DepthNet forward+backward at 12x128x160 needed 2.2x the temp memory and 1.16x the time
+    (BENCHMARKS.md).
+    """
+    mult = kernel.shape[-1] // x.shape[-1]
+    h_out, w_out = (x.shape[1] + 2 * p - k) // s + 1, (x.shape[2] + 2 * p - k) // s + 1
+    return _shifted_sum(_pad_repeat(x, p, mult), kernel[:, :, 0], s, h_out, w_out)
+
+
+def _shifted_depthwise_fwd(x, kernel, k, s, p):
+    return shifted_depthwise(x, kernel, k, s, p), (x, kernel)
+
+
+def _shifted_depthwise_bwd(k, s, p, res, dy):
+    x, kernel = res
+    b, h, w, c = x.shape
+    mult = kernel.shape[-1] // c
+    h_out, w_out = dy.shape[1], dy.shape[2]
+    xp = _pad_repeat(x, p, mult)
+    # Σ over (b, h, w) as a ones-vector matmul: XLA:CPU's reduction over the major axes is ~3x slower.
+    ones = jnp.ones((b * h_out * w_out,), dy.dtype)
+    dk = jnp.stack([jnp.stack([ones @ (_taps(xp, i, j, s, h_out, w_out) * dy).reshape(-1, dy.shape[-1])
+                               for j in range(k)]) for i in range(k)])[:, :, None, :]
+    # dx[a] = Σ_i dy_dilated[a + p - i] · w[i]: pad the dilated cotangent by k-1-p in front and
+    # correlate it with the flipped kernel (negative end padding crops what no input reads).
+    lo = k - 1 - p
+    dyp = jax.lax.pad(dy, jnp.zeros((), dy.dtype), (
+        (0, 0, 0), (lo, h + p - (h_out - 1) * s - 1, s - 1), (lo, w + p - (w_out - 1) * s - 1, s - 1), (0, 0, 0)))
+    dx = _shifted_sum(dyp, kernel[::-1, ::-1, 0], 1, h, w)
+    if mult > 1:
+        dx = dx.reshape(b, h, w, c, mult).sum(-1)
+    return dx, dk
+
+
+shifted_depthwise.defvjp(_shifted_depthwise_fwd, _shifted_depthwise_bwd)
+
+
 class DepthwiseConv(nn.Module):
     """Depthwise k x k conv with channel multiplier `features // C_in` (output o reads input
     o // multiplier, as PyTorch groups=C_in), zero padding `padding`, variables as nn.Conv's."""
@@ -126,18 +194,7 @@ class DepthwiseConv(nn.Module):
             raise ValueError(f"depthwise conv: {self.features} outputs is not a multiple of {c} inputs")
         kernel = self.param("kernel", nn.initializers.lecun_normal(), (k, k, 1, self.features), jnp.float32)
         if _use_shifted():
-            xp = jnp.pad(x, ((0, 0), (p, p), (p, p), (0, 0)))
-            if self.features != c:
-                xp = jnp.repeat(xp, self.features // c, axis=-1)
-            h_out = (x.shape[1] + 2 * p - k) // s + 1
-            w_out = (x.shape[2] + 2 * p - k) // s + 1
-            y = None
-            for i in range(k):
-                for j in range(k):
-                    tap = jax.lax.slice(
-                        xp, (0, i, j, 0), (xp.shape[0], i + s * (h_out - 1) + 1, j + s * (w_out - 1) + 1, xp.shape[3]),
-                        (1, s, s, 1))
-                    y = tap * kernel[i, j, 0] if y is None else y + tap * kernel[i, j, 0]
+            y = shifted_depthwise(x, kernel, k, s, p)
         else:
             y = jax.lax.conv_general_dilated(
                 x, kernel, (s, s), ((p, p), (p, p)), dimension_numbers=("NHWC", "HWIO", "NHWC"),
