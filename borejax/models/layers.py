@@ -137,10 +137,9 @@ def shifted_depthwise(x: jax.Array, kernel: jax.Array, k: int, s: int, p: int) -
 
     Its gradient is written out (custom VJP): the backward pass keeps only x and the kernel,
     computes dx as one more shifted sum (the cotangent, dilated by s and padded, against the
-    flipped kernel) and each kernel tap's gradient as a matmul with a ones vector. With plain
-    autodiff of the sum, XLA:CPU holds k² products at once in slow major-axis reductions: the
-    DepthNet forward+backward at 12x128x160 needed 2.2x the temp memory and 1.16x the time
-    (BENCHMARKS.md).
+    flipped kernel) and the kernel's gradient with matmuls. With plain autodiff of the sum,
+    XLA:CPU holds the k² products at once and reduces them slowly: the DepthNet
+    forward+backward at 12x128x160 needed 2.1x the temp memory (BENCHMARKS.md).
     """
     mult = kernel.shape[-1] // x.shape[-1]
     h_out, w_out = (x.shape[1] + 2 * p - k) // s + 1, (x.shape[2] + 2 * p - k) // s + 1
@@ -157,10 +156,14 @@ def _shifted_depthwise_bwd(k, s, p, res, dy):
     mult = kernel.shape[-1] // c
     h_out, w_out = dy.shape[1], dy.shape[2]
     xp = _pad_repeat(x, p, mult)
-    # Σ over (b, h, w) as a ones-vector matmul: XLA:CPU's reduction over the major axes is ~3x slower.
+    # Σ over (b, h, w) as a matmul: XLA:CPU's reduction over the major axes is ~2-3x slower.
+    # One matmul per kernel row (a ones vector times the row's k products side by side), which
+    # compiles faster than one per tap and runs as fast.
     ones = jnp.ones((b * h_out * w_out,), dy.dtype)
-    dk = jnp.stack([jnp.stack([ones @ (_taps(xp, i, j, s, h_out, w_out) * dy).reshape(-1, dy.shape[-1])
-                               for j in range(k)]) for i in range(k)])[:, :, None, :]
+    f = dy.shape[-1]
+    dk = jnp.stack([(ones @ jnp.concatenate([(_taps(xp, i, j, s, h_out, w_out) * dy).reshape(-1, f)
+                                             for j in range(k)], axis=1)).reshape(k, f)
+                    for i in range(k)])[:, :, None, :]
     # dx[a] = Σ_i dy_dilated[a + p - i] · w[i]: pad the dilated cotangent by k-1-p in front and
     # correlate it with the flipped kernel (negative end padding crops what no input reads).
     lo = k - 1 - p
