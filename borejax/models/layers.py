@@ -7,8 +7,8 @@ reflection padding, exact GELU, Hardswish, and 2x bilinear upsampling with half-
 from __future__ import annotations
 
 import contextlib
-import functools
 import contextvars
+import functools
 from typing import Callable, Iterator, Sequence
 
 import flax.linen as nn
