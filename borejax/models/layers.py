@@ -103,9 +103,16 @@ def depthwise_impl(impl: str) -> Iterator[None]:
         _DEPTHWISE_IMPL.reset(token)
 
 
-def _use_shifted() -> bool:
+def use_shifted() -> bool:
+    """Whether depthwise and 1x1 convs run as shifted sums / matmuls here (see `depthwise_impl`)."""
     impl = _DEPTHWISE_IMPL.get()
     return impl == "shifted" or (impl == "auto" and jax.default_backend() == "cpu")
+
+
+def grouped_conv(x: jax.Array, kernel: jax.Array, padding: int, groups: int = 1, stride: int = 1) -> jax.Array:
+    """NHWC conv with an HWIO kernel, zero padding, `groups` feature groups (one ONNX Conv)."""
+    return jax.lax.conv_general_dilated(x, kernel, (stride, stride), ((padding, padding), (padding, padding)),
+                                        dimension_numbers=("NHWC", "HWIO", "NHWC"), feature_group_count=groups)
 
 
 def _taps(xp: jax.Array, i: int, j: int, s: int, h_out: int, w_out: int) -> jax.Array:
@@ -196,12 +203,10 @@ class DepthwiseConv(nn.Module):
         if self.features % c:
             raise ValueError(f"depthwise conv: {self.features} outputs is not a multiple of {c} inputs")
         kernel = self.param("kernel", nn.initializers.lecun_normal(), (k, k, 1, self.features), jnp.float32)
-        if _use_shifted():
+        if use_shifted():
             y = shifted_depthwise(x, kernel, k, s, p)
         else:
-            y = jax.lax.conv_general_dilated(
-                x, kernel, (s, s), ((p, p), (p, p)), dimension_numbers=("NHWC", "HWIO", "NHWC"),
-                feature_group_count=c)
+            y = grouped_conv(x, kernel, p, groups=c, stride=s)
         if self.use_bias:
             y = y + self.param("bias", nn.initializers.zeros_init(), (self.features,), jnp.float32)
         return y
@@ -224,17 +229,6 @@ class ConvParams(nn.Module):
         return kernel, self.param("bias", nn.initializers.zeros_init(), (self.features,), jnp.float32)
 
 
-def grouped_conv(x: jax.Array, kernel: jax.Array, padding: int, groups: int = 1) -> jax.Array:
-    """Stride-1 NHWC conv with an HWIO kernel, zero padding, `groups` feature groups (one ONNX Conv)."""
-    return jax.lax.conv_general_dilated(x, kernel, (1, 1), ((padding, padding), (padding, padding)),
-                                        dimension_numbers=("NHWC", "HWIO", "NHWC"), feature_group_count=groups)
-
-
-def use_shifted() -> bool:
-    """Whether depthwise and 1x1 convs run as shifted sums / matmuls here (see `depthwise_impl`)."""
-    return _use_shifted()
-
-
 class PointwiseConv(nn.Module):
     """1x1 conv (stride s, no padding) with nn.Conv's variables (`kernel` (1, 1, C, F), `bias`).
 
@@ -250,12 +244,11 @@ class PointwiseConv(nn.Module):
         s = self.stride
         kernel = self.param("kernel", nn.initializers.lecun_normal(), (1, 1, x.shape[-1], self.features),
                             jnp.float32)
-        if _use_shifted():
+        if use_shifted():
             xs = x if s == 1 else x[:, ::s, ::s]
             y = jnp.einsum("bhwc,cf->bhwf", xs, kernel[0, 0])
         else:
-            y = jax.lax.conv_general_dilated(x, kernel, (s, s), ((0, 0), (0, 0)),
-                                             dimension_numbers=("NHWC", "HWIO", "NHWC"))
+            y = grouped_conv(x, kernel, 0, stride=s)
         if self.use_bias:
             y = y + self.param("bias", nn.initializers.zeros_init(), (self.features,), jnp.float32)
         return y
