@@ -32,6 +32,7 @@ SECTIONS = {
     "data": "benchlib.data",
     "onnx": "benchlib.onnx",
     "train": "benchlib.train",
+    "learn": "benchlib.learn",
 }
 
 

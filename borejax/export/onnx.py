@@ -28,6 +28,7 @@ Library use::
 from __future__ import annotations
 
 import contextlib
+import logging
 import os
 import pathlib
 import tempfile
@@ -183,6 +184,20 @@ def _export_layers():
             yield
 
 
+@contextlib.contextmanager
+def _quiet_ir_serializer():
+    """Silence onnx_ir's per-value "value type ... is not known" warnings while jax2onnx serialises:
+    they concern shape constants whose type ONNX infers anyway (the graph is checked afterwards),
+    and a DepthNet export prints hundreds of them."""
+    logger = logging.getLogger("onnx_ir.serde")
+    level = logger.level
+    logger.setLevel(logging.ERROR)
+    try:
+        yield
+    finally:
+        logger.setLevel(level)
+
+
 def _single_axis_softmax(fn: Callable) -> Callable:
     """``fn`` with ``jax.nn.softmax`` over several contiguous axes computed as one softmax over
     their flattened product (the same numbers), for the duration of the trace.
@@ -221,7 +236,7 @@ def trace_onnx(fn: Callable, input_shape: tuple[int, int, int, int], *, dynamic_
     from jax2onnx import to_onnx
 
     spec = (("N",) if dynamic_batch else (int(input_shape[0]),)) + tuple(int(d) for d in input_shape[1:])
-    with _export_layers(), _without_jax2onnx_transpose_passes():
+    with _export_layers(), _without_jax2onnx_transpose_passes(), _quiet_ir_serializer():
         model = to_onnx(_single_axis_softmax(fn), [spec], opset=opset, model_name="borejax_depthnet",
                         input_names=[INPUT_NAME], output_names=[OUTPUT_NAME])
     if optimize:
