@@ -4,9 +4,9 @@ DepthNet alone (from random initialisation, BatchNorm in training mode) is fitte
 depth of the training scenes with a scale-invariant L1 loss on log depth, Adam, batch 4, random
 horizontal flips. Every `--eval-every` steps the median-scaled AbsRel on the held-out scenes
 (the dataset's validation scenes and its `testing/` scenes) is printed next to the untrained
-network's and a constant prediction's. Self-supervised training (photometric warping with an
-estimated pose, pseudo depth only up to an affine map) gets a weaker signal per step than this,
-so the curve is an upper bound on what the default training run can reach in as many steps.
+network's and a constant prediction's. No training signal is better than the answer, so the
+curve shows what this many steps can teach the network on this data (self-supervised training
+sees only photometric warping and pseudo depth up to an affine map).
 
   python tools/bench.py learn                          # built-in synthetic data, 96x128, 300 steps
   python tools/bench.py learn --data DIR --steps 1000  # another dataset in SC-Depth layout with depth/
@@ -54,20 +54,14 @@ def _load_training_frames(root, height: int, width: int):
     return np.stack(imgs), np.stack(depths)[..., None]
 
 
-def _constant_abs_rel(root, split: str, dataset: str, limit: int | None) -> float:
+def _constant_abs_rel(batches, dataset: str) -> float:
     """Mean AbsRel of predicting one constant per image (median scaling makes its value irrelevant)."""
     import numpy as np
 
     from borejax import metrics
-    from borejax.data import pipeline
 
-    values = []
-    for i, item in enumerate(pipeline.eval_items(root, split)):
-        if limit is not None and i >= limit:
-            break
-        gt = item.load()["depth"].astype(np.float32)
-        values.append(metrics.depth_errors(gt[None], np.ones_like(gt)[None], dataset)["abs_rel"])
-    return float(np.mean(values))
+    return float(np.mean([metrics.depth_errors(gt[None], np.ones_like(gt)[None], dataset)["abs_rel"]
+                          for batch in batches for gt in batch["depth"]]))
 
 
 def run(args: argparse.Namespace) -> dict:
@@ -117,13 +111,14 @@ def run(args: argparse.Namespace) -> dict:
         updates, opt_state = tx.update(grads, opt_state, params)
         return optax.apply_updates(params, updates), new_stats, opt_state, loss
 
+    # the held-out sets are small: read them once, not at every evaluation
+    held_out_sets = {split: list(pipeline.eval_batches(root, split, height=height, width=width, batch_size=4,
+                                                       limit=limit)) for split in ("val", "test")}
+
     def held_out(params, stats) -> dict:
-        out = {}
-        for split in ("val", "test"):
-            batches = pipeline.eval_batches(root, split, height=height, width=width, batch_size=4, limit=limit)
-            out[f"{split}_abs_rel"] = evaluate_depth({"params": params, "batch_stats": stats}, net, batches, dataset,
-                                                     dbe=False)["abs_rel"]
-        return out
+        return {f"{split}_abs_rel": evaluate_depth({"params": params, "batch_stats": stats}, net, batches, dataset,
+                                                   dbe=False)["abs_rel"]
+                for split, batches in held_out_sets.items()}
 
     params, stats = variables["params"], variables["batch_stats"]
     opt_state = tx.init(params)
@@ -145,7 +140,7 @@ def run(args: argparse.Namespace) -> dict:
             rows.append({"step": i, "train_loss": float(np.mean(losses)), **held_out(params, stats),
                          "elapsed_s": time.perf_counter() - start})
             losses = []
-    constant = {split: _constant_abs_rel(root, split, dataset, limit) for split in ("val", "test")}
+    constant = {split: _constant_abs_rel(batches, dataset) for split, batches in held_out_sets.items()}
     rows.append({"step": "constant", "train_loss": None, "val_abs_rel": constant["val"],
                  "test_abs_rel": constant["test"], "elapsed_s": None})
     return {
