@@ -1,3 +1,26 @@
 """borejax: BoRe-Depth in JAX/Flax."""
 
+import os as _os
+
 __version__ = "0.1.0"
+
+# XLA:CPU (jaxlib 0.10) routes convolutions through its YNNPACK library fusions by default; on
+# this project's CPUs its own kernels run a 3x3 conv's forward+backward about 2x faster and the
+# stage-2 train step faster too (BENCHMARKS.md, "XLA:CPU flags"). XLA reads XLA_FLAGS once,
+# when JAX creates its CPU client, so this only takes effect when borejax is imported before
+# JAX first computes (every borejax command does so). A flag the user names in XLA_FLAGS wins;
+# BOREJAX_XLA_DEFAULTS=0 leaves XLA_FLAGS untouched.
+XLA_CPU_DEFAULTS = ("--xla_cpu_experimental_ynn_fusion_type=",)
+
+
+def _apply_xla_defaults() -> None:
+    if _os.environ.get("BOREJAX_XLA_DEFAULTS", "1") == "0":
+        return
+    flags = _os.environ.get("XLA_FLAGS", "")
+    for flag in XLA_CPU_DEFAULTS:
+        if flag.split("=", 1)[0] not in flags:
+            flags = f"{flags} {flag}".strip()
+    _os.environ["XLA_FLAGS"] = flags
+
+
+_apply_xla_defaults()

@@ -273,28 +273,44 @@ def nhwc_to_nchw(a):
     return np.ascontiguousarray(np.transpose(a, (0, 3, 1, 2)))
 
 
-@pytest.mark.parametrize("kernel,stride,mult,size", [(3, 1, 1, (12, 10)), (3, 2, 1, (12, 10)), (3, 2, 1, (11, 9)),
-                                                     (7, 1, 1, (12, 10)), (5, 2, 1, (9, 12)), (3, 1, 2, (12, 10))])
-def test_depthwise_impls_agree(kernel, stride, mult, size):
-    """The shifted sum and its hand-written VJP against XLA's grouped conv and its autodiff."""
-    x = jax.random.normal(jax.random.PRNGKey(0), (2, *size, 4))
-    conv = layers.DepthwiseConv(4 * mult, kernel, stride)
-    variables = conv.init(jax.random.PRNGKey(1), x)
-    variables = jax.tree.map(lambda a: a + 0.1, variables)  # non-zero bias
-    ct = jax.random.normal(jax.random.PRNGKey(2), conv.apply(variables, x).shape)
+def _assert_impls_agree(layer, x, param_atol):
+    """Outputs and gradients of `layer` (non-zero parameters) traced the CPU way ("shifted":
+    written-out VJPs) and as single XLA conv / dot ops with autodiff ("conv")."""
+    variables = jax.tree.map(lambda a: a + 0.1, layer.init(jax.random.PRNGKey(1), x))  # non-zero bias
+    ct = jax.random.normal(jax.random.PRNGKey(2), layer.apply(variables, x).shape)
 
     def loss(v, x):
-        return jnp.sum(jnp.sin(conv.apply(v, x)) * ct)
+        return jnp.sum(jnp.sin(layer.apply(v, x)) * ct)
 
     out = {}
     for impl in ("shifted", "conv"):
         with layers.depthwise_impl(impl):
-            out[impl] = jax.jit(conv.apply)(variables, x), jax.jit(jax.grad(loss, (0, 1)))(variables, x)
+            out[impl] = jax.jit(layer.apply)(variables, x), jax.jit(jax.grad(loss, (0, 1)))(variables, x)
     (y_s, (gv_s, gx_s)), (y_c, (gv_c, gx_c)) = out["shifted"], out["conv"]
     np.testing.assert_allclose(y_s, y_c, atol=1e-5)
     np.testing.assert_allclose(gx_s, gx_c, atol=1e-5)
+    assert jax.tree.structure(gv_s) == jax.tree.structure(gv_c)
     for a, b in zip(jax.tree.leaves(gv_s), jax.tree.leaves(gv_c)):
-        np.testing.assert_allclose(a, b, atol=1e-4, rtol=1e-5)
+        np.testing.assert_allclose(a, b, atol=param_atol, rtol=1e-5)
+
+
+@pytest.mark.parametrize("make", [lambda: layers.PointwiseConv(6, 1), lambda: layers.PointwiseConv(6, 2),
+                                  lambda: layers.PointwiseConv(6, 1, use_bias=False), lambda: layers.Dense(6)],
+                         ids=["pointwise", "pointwise-stride2", "pointwise-no-bias", "dense"])
+def test_dense_vjp_matches_autodiff(make):
+    """1x1 convs and Dense layers: `layers.dense`'s VJP against XLA's conv / dot."""
+    _assert_impls_agree(make(), jax.random.normal(jax.random.PRNGKey(0), (2, 7, 5, 4)), 1e-5)
+
+
+@pytest.mark.parametrize("kernel,stride,mult,size", [(3, 1, 1, (12, 10)), (3, 2, 1, (12, 10)), (3, 2, 1, (11, 9)),
+                                                     (7, 1, 1, (12, 10)), (5, 2, 1, (9, 12)), (3, 1, 2, (12, 10)),
+                                                     (3, 1, 2, (6, 13))])
+def test_depthwise_impls_agree(kernel, stride, mult, size):
+    """The shifted sum and its hand-written VJP (kernel and bias) against XLA's grouped conv
+    and its autodiff. Output widths 10, 5, 6 and 13 cover the gradients' column groups of 5,
+    5 (one group), 6 and 1."""
+    x = jax.random.normal(jax.random.PRNGKey(0), (2, *size, 4))
+    _assert_impls_agree(layers.DepthwiseConv(4 * mult, kernel, stride), x, 1e-4)
     with pytest.raises(ValueError, match="depthwise impl"):
         with layers.depthwise_impl("fft"):
             pass

@@ -90,10 +90,11 @@ _DEPTHWISE_IMPL = contextvars.ContextVar("borejax_depthwise_impl", default="auto
 
 @contextlib.contextmanager
 def depthwise_impl(impl: str) -> Iterator[None]:
-    """Choose how depthwise and 1x1 convs are traced: "shifted" (depthwise as a sum of k² shifted,
-    scaled copies, 10-30x faster than XLA:CPU's grouped conv; 1x1 as a matmul, whose backward is
-    about 3x faster there than the conv's), "conv" (one conv op each: what an ONNX / TensorRT
-    export wants) or "auto" (shifted on CPU, conv elsewhere). Same variables either way."""
+    """Choose how depthwise convs, 1x1 convs and Dense layers are traced: "shifted" (depthwise
+    as a sum of k² shifted, scaled copies, 10-30x faster than XLA:CPU's grouped conv; 1x1 convs
+    and Dense layers as `dense`, a matmul with a written-out VJP), "conv" (one conv or dot op
+    each: what an ONNX / TensorRT export wants) or "auto" (shifted on CPU, conv elsewhere).
+    Same variables either way."""
     if impl not in ("auto", "shifted", "conv"):
         raise ValueError(f"depthwise impl must be 'auto', 'shifted' or 'conv', got {impl!r}")
     token = _DEPTHWISE_IMPL.set(impl)
@@ -157,20 +158,31 @@ def _shifted_depthwise_fwd(x, kernel, k, s, p):
     return shifted_depthwise(x, kernel, k, s, p), (x, kernel)
 
 
+def _column_group(w_out: int, target: int = 8) -> int:
+    """The largest divisor of w_out that is at most `target`."""
+    return max(d for d in range(1, min(w_out, target) + 1) if w_out % d == 0)
+
+
 def _shifted_depthwise_bwd(k, s, p, res, dy):
     x, kernel = res
     b, h, w, c = x.shape
     mult = kernel.shape[-1] // c
     h_out, w_out = dy.shape[1], dy.shape[2]
     xp = _pad_repeat(x, p, mult)
-    # Σ over (b, h, w) as a matmul: XLA:CPU's reduction over the major axes is ~2-3x slower.
-    # One matmul per kernel row (a ones vector times the row's k products side by side), which
-    # compiles faster than one per tap and runs as fast.
-    ones = jnp.ones((b * h_out * w_out,), dy.dtype)
+    # Σ over (b, h, w) in two parts. Inside the products' fusion, Σ over groups of g ≈ 8
+    # neighbouring columns (XLA:CPU reduces a short middle axis fast, a long or major one
+    # slowly); then Σ over (b, h) as a matmul with a ones vector, one per kernel row with that
+    # row's k taps side by side; the last Σ over w / g is small. 3-8x faster than one matmul
+    # over all b·h·w products, and closer to the float64 sum (BENCHMARKS.md).
     f = dy.shape[-1]
-    dk = jnp.stack([(ones @ jnp.concatenate([(_taps(xp, i, j, s, h_out, w_out) * dy).reshape(-1, f)
-                                             for j in range(k)], axis=1)).reshape(k, f)
-                    for i in range(k)])[:, :, None, :]
+    g = _column_group(w_out)
+    ones = jnp.ones((b * h_out,), dy.dtype)
+    rows = []
+    for i in range(k):
+        part = jnp.concatenate([(_taps(xp, i, j, s, h_out, w_out) * dy).reshape(b * h_out, w_out // g, g, f).sum(2)
+                                for j in range(k)], axis=-1)
+        rows.append((ones @ part.reshape(b * h_out, -1)).reshape(w_out // g, k, f).sum(0))
+    dk = jnp.stack(rows)[:, :, None, :]
     # dx[a] = Σ_i dy_dilated[a + p - i] · w[i]: pad the dilated cotangent by k-1-p in front and
     # correlate it with the flipped kernel (negative end padding crops what no input reads).
     lo = k - 1 - p
@@ -183,6 +195,25 @@ def _shifted_depthwise_bwd(k, s, p, res, dy):
 
 
 shifted_depthwise.defvjp(_shifted_depthwise_fwd, _shifted_depthwise_bwd)
+
+
+def sum_rows(t: jax.Array) -> jax.Array:
+    """Σ of an NHWC array over N, H and W, without XLA:CPU's slow reduction over major axes:
+    Σ over groups of ≈ 8 columns inside one fusion, then a matmul with a ones vector."""
+    f, w = t.shape[-1], t.shape[-2]
+    g = _column_group(w)
+    part = t.reshape(-1, w // g, g, f).sum(2)
+    ones = jnp.ones((part.shape[0],), t.dtype)
+    return (ones @ part.reshape(part.shape[0], -1)).reshape(w // g, f).sum(0)
+
+
+@jax.custom_vjp
+def add_bias(y: jax.Array, b: jax.Array) -> jax.Array:
+    """y + b over the last axis; the bias gradient is `sum_rows` of the cotangent."""
+    return y + b
+
+
+add_bias.defvjp(lambda y, b: (y + b, None), lambda _, dy: (dy, sum_rows(dy)))
 
 
 class DepthwiseConv(nn.Module):
@@ -208,7 +239,8 @@ class DepthwiseConv(nn.Module):
         else:
             y = grouped_conv(x, kernel, p, groups=c, stride=s)
         if self.use_bias:
-            y = y + self.param("bias", nn.initializers.zeros_init(), (self.features,), jnp.float32)
+            bias = self.param("bias", nn.initializers.zeros_init(), (self.features,), jnp.float32)
+            y = add_bias(y, bias) if use_shifted() else y + bias
         return y
 
 
@@ -229,10 +261,59 @@ class ConvParams(nn.Module):
         return kernel, self.param("bias", nn.initializers.zeros_init(), (self.features,), jnp.float32)
 
 
+@jax.custom_vjp
+def dense(x: jax.Array, w: jax.Array, b: jax.Array | None) -> jax.Array:
+    """(..., C) @ (C, F) (+ b): Dense layers and 1x1 convs on the CPU, with a written-out VJP.
+
+    Under autodiff XLA:CPU fuses the transpose that the weight gradient Σ_n x[n]ᵀ dy[n] needs
+    into whatever produced the cotangent (slices and adds from a pad or split, a GELU's
+    derivative), and reduces the bias gradient over the rows with its slow column reduction.
+    Here the cotangent is materialised first (an optimisation barrier), which leaves a plain
+    transpose, and the bias gradient is a matmul with a ones vector. The DepthNet
+    forward+backward ran 1.5x faster (BENCHMARKS.md)."""
+    y = jnp.einsum("...c,cf->...f", x, w)
+    return y if b is None else y + b
+
+
+def _dense_fwd(x, w, b):
+    return dense(x, w, b), (x, w, b is None)
+
+
+def _dense_bwd(res, dy):
+    x, w, no_bias = res
+    dy = jax.lax.optimization_barrier(dy)
+    c, f = w.shape
+    dy2 = dy.reshape(-1, f)
+    dw = jnp.einsum("nc,nf->cf", x.reshape(-1, c), dy2)
+    db = None if no_bias else jnp.ones((dy2.shape[0],), dy.dtype) @ dy2
+    return jnp.einsum("...f,cf->...c", dy, w), dw, db
+
+
+dense.defvjp(_dense_fwd, _dense_bwd)
+
+
+class Dense(nn.Module):
+    """nn.Dense's variables (`kernel` (C, F), `bias`) and initialisers; `dense` on the CPU."""
+
+    features: int
+    use_bias: bool = True
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        kernel = self.param("kernel", nn.initializers.lecun_normal(), (x.shape[-1], self.features), jnp.float32)
+        bias = self.param("bias", nn.initializers.zeros_init(), (self.features,), jnp.float32) if self.use_bias else None
+        if use_shifted():
+            return dense(x, kernel, bias)
+        # dot_general as nn.Dense writes it: jax2onnx makes a MatMul (an Einsum with an
+        # ellipsis would not parse in TensorRT)
+        y = jax.lax.dot_general(x, kernel, (((x.ndim - 1,), (0,)), ((), ())))
+        return y if bias is None else y + bias
+
+
 class PointwiseConv(nn.Module):
     """1x1 conv (stride s, no padding) with nn.Conv's variables (`kernel` (1, 1, C, F), `bias`).
 
-    On the CPU it is a strided slice and a matmul: XLA:CPU computes a 1x1 convolution's weight
+    On the CPU it is a strided slice and `dense`: XLA:CPU computes a 1x1 convolution's weight
     gradient as a slow convolution, a matmul's as a fast one."""
 
     features: int
@@ -244,14 +325,11 @@ class PointwiseConv(nn.Module):
         s = self.stride
         kernel = self.param("kernel", nn.initializers.lecun_normal(), (1, 1, x.shape[-1], self.features),
                             jnp.float32)
+        bias = self.param("bias", nn.initializers.zeros_init(), (self.features,), jnp.float32) if self.use_bias else None
         if use_shifted():
-            xs = x if s == 1 else x[:, ::s, ::s]
-            y = jnp.einsum("bhwc,cf->bhwf", xs, kernel[0, 0])
-        else:
-            y = grouped_conv(x, kernel, 0, stride=s)
-        if self.use_bias:
-            y = y + self.param("bias", nn.initializers.zeros_init(), (self.features,), jnp.float32)
-        return y
+            return dense(x if s == 1 else x[:, ::s, ::s], kernel[0, 0], bias)
+        y = grouped_conv(x, kernel, 0, stride=s)
+        return y if bias is None else y + bias
 
 
 def conv(features: int, kernel_size: int = 1, *, stride: int = 1, padding: int | None = None,

@@ -157,7 +157,7 @@ class FactorAttConvRelPosEnc(nn.Module):
     @nn.compact
     def __call__(self, x: jax.Array, crpe: nn.Module) -> jax.Array:
         b, h, w, c = x.shape
-        qkv = nn.Dense(3 * c, name="qkv")(x)
+        qkv = layers.Dense(3 * c, name="qkv")(x)
         # Channel order of qkv is (q/k/v, head, c): three contiguous thirds.
         q, k, v = jnp.split(qkv.reshape(b, h * w, 3 * c), 3, axis=-1)  # (B, N, C) each
         k_softmax = jax.nn.softmax(k, axis=1)  # over all tokens, per channel
@@ -166,7 +166,7 @@ class FactorAttConvRelPosEnc(nn.Module):
         factor_att = jnp.einsum("bnk,bkv->bnv", q, k_t_v)
         image = (b, h, w, c)
         out = factor_att.reshape(image) + crpe(q.reshape(image), v.reshape(image))
-        return nn.Dense(c, name="proj")(out)
+        return layers.Dense(c, name="proj")(out)
 
 
 class Mlp(nn.Module):
@@ -174,8 +174,8 @@ class Mlp(nn.Module):
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
-        y = layers.gelu(nn.Dense(self.hidden, name="fc1")(x))
-        return nn.Dense(x.shape[-1], name="fc2")(y)
+        y = layers.gelu(layers.Dense(self.hidden, name="fc1")(x))
+        return layers.Dense(x.shape[-1], name="fc2")(y)
 
 
 def layer_norm(name: str) -> nn.LayerNorm:

@@ -40,7 +40,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--encoder", default="mpvit_tiny", help="DepthNet and teacher encoder family (default: mpvit_tiny)")
     parser.add_argument("--xla-flags", action="append", default=None, metavar="FLAGS",
                         help="an XLA_FLAGS set to compare (repeat the option; one subprocess each; "
-                             "default: the environment's). Write --xla-flags=... for values starting with --")
+                             "default: the environment's). Write --xla-flags=... for values starting with --. "
+                             "`import borejax` adds its CPU defaults to each set unless BOREJAX_XLA_DEFAULTS=0; "
+                             "the table shows the flags each row ran with")
     parser.add_argument("--one", default=None, help=argparse.SUPPRESS)  # internal: one measurement in this process
 
 
@@ -95,7 +97,9 @@ def measure(size: str, batch: int, iters: int, encoder: str) -> dict:
             "min_s": round(min(times), 3), "images_per_s": round(batch["tgt_img"].shape[0] / med, 2),
             "iters": iters, "compile_s": round(compile_s, 1), "xla_temp_mb": round(temp_mb, 1),
             "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
-            "device": str(jax.devices()[0].device_kind), "loss": float(m["loss"])}
+            "device": str(jax.devices()[0].device_kind), "loss": float(m["loss"]),
+            # what XLA ran with: the requested set plus what `import borejax` added to it
+            "xla_flags": os.environ.get("XLA_FLAGS", "") or "(none)"}
 
 
 def run(args) -> dict:
@@ -123,7 +127,6 @@ def run(args) -> dict:
                              "median_s": f"failed: {why}"})
                 continue
             row = json.loads(line[-1][len("RESULT "):])
-            row["xla_flags"] = flags or "(none)"
             rows.append(row)
     notes = ["Each row is a fresh process: compile time is a cold compile (no persistent cache).",
              "PyTorch reference measured on this machine kind (issue 6): about 10.5 s/step at 256x320 and "
