@@ -6,7 +6,7 @@ __version__ = "0.1.0"
 
 # XLA:CPU (jaxlib 0.10) routes convolutions through its YNNPACK library fusions by default; on
 # this project's CPUs its own kernels run a 3x3 conv's forward+backward about 2x faster and the
-# stage-2 train step faster too (BENCHMARKS.md, "XLA:CPU flags"). XLA reads XLA_FLAGS once,
+# stage-2 train step faster too (BENCHMARKS.md, "Train step: XLA:CPU's YNNPACK fusions off"). XLA reads XLA_FLAGS once,
 # when JAX creates its CPU client, so this only takes effect when borejax is imported before
 # JAX first computes (every borejax command does so). A flag the user names in XLA_FLAGS wins;
 # BOREJAX_XLA_DEFAULTS=0 leaves XLA_FLAGS untouched.

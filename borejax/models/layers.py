@@ -163,26 +163,32 @@ def _column_group(w_out: int, target: int = 8) -> int:
     return max(d for d in range(1, min(w_out, target) + 1) if w_out % d == 0)
 
 
+def _column_partials(t: jax.Array, g: int) -> jax.Array:
+    """(..., W, F) -> (R, W / g, F): Σ over groups of g neighbouring columns, inside the fusion
+    that produces t (XLA:CPU reduces a short middle axis fast, a long or major one slowly)."""
+    return t.reshape(-1, t.shape[-2] // g, g, t.shape[-1]).sum(2)
+
+
+def _sum_partials(part: jax.Array) -> jax.Array:
+    """(R, W', F) -> (F,): Σ over R as a matmul with a ones vector, then the small Σ over W'."""
+    ones = jnp.ones((part.shape[0],), part.dtype)
+    return (ones @ part.reshape(part.shape[0], -1)).reshape(part.shape[1], -1).sum(0)
+
+
 def _shifted_depthwise_bwd(k, s, p, res, dy):
     x, kernel = res
     b, h, w, c = x.shape
     mult = kernel.shape[-1] // c
     h_out, w_out = dy.shape[1], dy.shape[2]
     xp = _pad_repeat(x, p, mult)
-    # Σ over (b, h, w) in two parts. Inside the products' fusion, Σ over groups of g ≈ 8
-    # neighbouring columns (XLA:CPU reduces a short middle axis fast, a long or major one
-    # slowly); then Σ over (b, h) as a matmul with a ones vector, one per kernel row with that
-    # row's k taps side by side; the last Σ over w / g is small. 3-8x faster than one matmul
+    # Each tap's products summed over (b, h, w): column partial sums, then one ones-vector
+    # matmul per kernel row with that row's k taps side by side. 3-8x faster than one matmul
     # over all b·h·w products, and closer to the float64 sum (BENCHMARKS.md).
     f = dy.shape[-1]
     g = _column_group(w_out)
-    ones = jnp.ones((b * h_out,), dy.dtype)
-    rows = []
-    for i in range(k):
-        part = jnp.concatenate([(_taps(xp, i, j, s, h_out, w_out) * dy).reshape(b * h_out, w_out // g, g, f).sum(2)
-                                for j in range(k)], axis=-1)
-        rows.append((ones @ part.reshape(b * h_out, -1)).reshape(w_out // g, k, f).sum(0))
-    dk = jnp.stack(rows)[:, :, None, :]
+    dk = jnp.stack([_sum_partials(jnp.concatenate([_column_partials(_taps(xp, i, j, s, h_out, w_out) * dy, g)
+                                                   for j in range(k)], axis=-1)).reshape(k, f)
+                    for i in range(k)])[:, :, None, :]
     # dx[a] = Σ_i dy_dilated[a + p - i] · w[i]: pad the dilated cotangent by k-1-p in front and
     # correlate it with the flipped kernel (negative end padding crops what no input reads).
     lo = k - 1 - p
@@ -200,11 +206,7 @@ shifted_depthwise.defvjp(_shifted_depthwise_fwd, _shifted_depthwise_bwd)
 def sum_rows(t: jax.Array) -> jax.Array:
     """Σ of an NHWC array over N, H and W, without XLA:CPU's slow reduction over major axes:
     Σ over groups of ≈ 8 columns inside one fusion, then a matmul with a ones vector."""
-    f, w = t.shape[-1], t.shape[-2]
-    g = _column_group(w)
-    part = t.reshape(-1, w // g, g, f).sum(2)
-    ones = jnp.ones((part.shape[0],), t.dtype)
-    return (ones @ part.reshape(part.shape[0], -1)).reshape(w // g, f).sum(0)
+    return _sum_partials(_column_partials(t, _column_group(t.shape[-2])))
 
 
 @jax.custom_vjp
