@@ -1,6 +1,7 @@
 """borejax.models: parity with the official PyTorch nets (golden fixtures), shapes, modes, errors."""
 
 import flax
+import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -300,6 +301,52 @@ def _assert_impls_agree(layer, x, param_atol):
 def test_dense_vjp_matches_autodiff(make):
     """1x1 convs and Dense layers: `layers.dense`'s VJP against XLA's conv / dot."""
     _assert_impls_agree(make(), jax.random.normal(jax.random.PRNGKey(0), (2, 7, 5, 4)), 1e-5)
+
+
+@pytest.mark.parametrize("shape", [(3, 6, 10, 5), (2, 4, 7, 3), (16, 8)], ids=["groups-5", "groups-7", "2d"])
+def test_batch_norm_train_matches_flax(shape):
+    """`BatchNormTrain` (what training uses on the CPU) against nn.BatchNorm: same variables,
+    output, running-statistics update and gradients of params and input; and the VJP of the
+    returned statistics against autodiff of the same formulas."""
+    rng = np.random.default_rng(0)
+    x = jnp.asarray(rng.normal(size=shape).astype(np.float32) * 2 + 1)
+    w = jnp.asarray(rng.normal(size=shape).astype(np.float32))
+    ref = nn.BatchNorm(use_running_average=False, momentum=layers.BN_MOMENTUM, epsilon=layers.BN_EPS)
+    new = layers.BatchNormTrain()
+    v = ref.init(jax.random.PRNGKey(0), x)
+    assert jax.tree.structure(v) == jax.tree.structure(new.init(jax.random.PRNGKey(0), x))
+    v = jax.tree.map(lambda a: a + jnp.asarray(rng.normal(size=a.shape).astype(np.float32)) * 0.3, v)
+
+    def run(mod):
+        def loss(p, x):
+            y, upd = mod.apply({"params": p, "batch_stats": v["batch_stats"]}, x, mutable=["batch_stats"])
+            return jnp.sum(y * w) + 0.01 * jnp.sum(y ** 3), (y, upd)
+        return jax.grad(loss, (0, 1), has_aux=True)(v["params"], x)
+
+    (gp_r, gx_r), (y_r, u_r) = run(ref)
+    (gp_n, gx_n), (y_n, u_n) = run(new)
+    np.testing.assert_allclose(y_n, y_r, atol=2e-6)
+    for a, b in zip(jax.tree.leaves(u_n), jax.tree.leaves(u_r)):
+        np.testing.assert_allclose(a, b, atol=1e-6)
+    np.testing.assert_allclose(gx_n, gx_r, rtol=1e-5, atol=1e-5)
+    for a, b in zip(jax.tree.leaves(gp_n), jax.tree.leaves(gp_r)):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5)
+
+    def stats_loss(bn):
+        def f(x):
+            y, m, var = bn(x)
+            return jnp.sum(jnp.sin(y)) + 3 * jnp.sum(m ** 2) + jnp.sum(jnp.sqrt(var))
+        return f
+
+    def by_formula(x):
+        axes = tuple(range(x.ndim - 1))
+        m = x.mean(axes)
+        var = jnp.maximum(0.0, (x * x).mean(axes) - m * m)
+        return (x - m) * jax.lax.rsqrt(var + 1e-5), m, var
+
+    ones, zeros = jnp.ones(shape[-1]), jnp.zeros(shape[-1])
+    np.testing.assert_allclose(jax.grad(stats_loss(lambda x: layers.batch_norm_train(x, ones, zeros, 1e-5)))(x),
+                               jax.grad(stats_loss(by_formula))(x), rtol=1e-5, atol=1e-5)
 
 
 @pytest.mark.parametrize("kernel,stride,mult,size", [(3, 1, 1, (12, 10)), (3, 2, 1, (12, 10)), (3, 2, 1, (11, 9)),

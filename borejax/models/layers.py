@@ -355,8 +355,74 @@ def conv(features: int, kernel_size: int = 1, *, stride: int = 1, padding: int |
     )
 
 
-def batch_norm(train: bool, name: str | None = None) -> nn.BatchNorm:
+def batch_norm(train: bool, name: str | None = None) -> nn.Module:
+    """BatchNorm2d (PyTorch's momentum and eps). Training on the CPU uses `BatchNormTrain` (same
+    variables, batch statistics and gradients as column sums); inference and the export path
+    stay nn.BatchNorm, which jax2onnx writes as one BatchNormalization node."""
+    if train and use_shifted():
+        return BatchNormTrain(momentum=BN_MOMENTUM, epsilon=BN_EPS, name=name)
     return nn.BatchNorm(use_running_average=not train, momentum=BN_MOMENTUM, epsilon=BN_EPS, name=name)
+
+
+def _rows_mean(t: jax.Array) -> jax.Array:
+    m = t.size // t.shape[-1]
+    return sum_rows(t) / m if t.ndim >= 3 else jnp.ones((t.shape[0],), t.dtype) @ t / m
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(3,))
+def batch_norm_train(x: jax.Array, scale: jax.Array, bias: jax.Array, eps: float):
+    """Training-mode BatchNorm over all axes but the last: (y, batch mean, batch variance).
+
+    As nn.BatchNorm computes it (variance E[x²] - E[x]², clipped at 0, y = (x - μ)·γ/√(σ²+ε) + β),
+    but every Σ over the rows, forward and backward, is `sum_rows`: XLA:CPU lowers a reduction
+    over the major axes of an activation to a slow tree of reduce-windows, which took ~15% of
+    the stage-2 step's op time (BENCHMARKS.md)."""
+    return _bn_fwd(x, scale, bias, eps)[0]
+
+
+def _bn_fwd(x, scale, bias, eps):
+    mean = _rows_mean(x)
+    var = jnp.maximum(0.0, _rows_mean(x * x) - mean * mean)
+    rstd = jax.lax.rsqrt(var + eps)
+    y = (x - mean) * (rstd * scale) + bias
+    return (y, mean, var), (x, mean, rstd, scale)
+
+
+def _bn_bwd(eps, res, cts):
+    del eps
+    x, mean, rstd, scale = res
+    dy, dmean, dvar = cts
+    m = x.size // x.shape[-1]
+    xhat = (x - mean) * rstd
+    dbias = _rows_mean(dy) * m
+    dscale = _rows_mean(dy * xhat) * m
+    # d/dx of the normalised output, plus the (usually zero) cotangents of the returned statistics
+    dx = (scale * rstd) * (dy - (dbias + xhat * dscale) / m) + (dmean + 2.0 * dvar * (x - mean)) / m
+    return dx, dscale, dbias
+
+
+batch_norm_train.defvjp(_bn_fwd, _bn_bwd)
+
+
+class BatchNormTrain(nn.Module):
+    """nn.BatchNorm in training mode (variables `scale`, `bias`; batch_stats `mean`, `var`; the
+    same running-average update), computed by `batch_norm_train`."""
+
+    momentum: float = BN_MOMENTUM
+    epsilon: float = BN_EPS
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        c = x.shape[-1]
+        ra_mean = self.variable("batch_stats", "mean", lambda: jnp.zeros((c,), jnp.float32))
+        ra_var = self.variable("batch_stats", "var", lambda: jnp.ones((c,), jnp.float32))
+        scale = self.param("scale", nn.initializers.ones_init(), (c,), jnp.float32)
+        bias = self.param("bias", nn.initializers.zeros_init(), (c,), jnp.float32)
+        y, mean, var = batch_norm_train(x, scale, bias, self.epsilon)
+        if not self.is_initializing():
+            ra_mean.value = self.momentum * ra_mean.value + (1 - self.momentum) * mean
+            ra_var.value = self.momentum * ra_var.value + (1 - self.momentum) * var
+        return y
 
 
 class ConvBN(nn.Module):
