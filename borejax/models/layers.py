@@ -181,14 +181,17 @@ def _shifted_depthwise_bwd(k, s, p, res, dy):
     mult = kernel.shape[-1] // c
     h_out, w_out = dy.shape[1], dy.shape[2]
     xp = _pad_repeat(x, p, mult)
-    # Each tap's products summed over (b, h, w): column partial sums, then one ones-vector
-    # matmul per kernel row with that row's k taps side by side. 3-8x faster than one matmul
-    # over all b·h·w products, and closer to the float64 sum (BENCHMARKS.md).
+    # Each tap's products summed over (b, h, w): per kernel row, one fusion forms the row's k
+    # products side by side and sums them over groups of g columns; one ones-vector matmul then
+    # sums all rows' partials over b·h. Fewer, larger ops than a fusion per tap (k + 2 instead
+    # of k² + 2k: XLA:CPU pays per op) and 3-8x faster than one matmul over all b·h·w products
+    # (BENCHMARKS.md).
     f = dy.shape[-1]
     g = _column_group(w_out)
-    dk = jnp.stack([_sum_partials(jnp.concatenate([_column_partials(_taps(xp, i, j, s, h_out, w_out) * dy, g)
-                                                   for j in range(k)], axis=-1)).reshape(k, f)
-                    for i in range(k)])[:, :, None, :]
+    rows = [jnp.stack([_taps(xp, i, j, s, h_out, w_out) * dy for j in range(k)], axis=3)  # (b, h, w, k, f)
+            .reshape(b * h_out, w_out // g, g, k * f).sum(2) for i in range(k)]
+    dk = _sum_partials(jnp.stack(rows, axis=2).reshape(b * h_out, w_out // g, k * k * f))
+    dk = dk.reshape(k, k, f)[:, :, None, :]
     # dx[a] = Σ_i dy_dilated[a + p - i] · w[i]: pad the dilated cotangent by k-1-p in front and
     # correlate it with the flipped kernel (negative end padding crops what no input reads).
     lo = k - 1 - p
