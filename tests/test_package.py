@@ -16,13 +16,18 @@ def _flags_after_import(**env) -> str:
                           check=True).stdout.strip()
 
 
+YNN, SCHED = "--xla_cpu_experimental_ynn_fusion_type=", "--xla_cpu_enable_concurrency_optimized_scheduler=true"
+
+
 @pytest.mark.parametrize("env,expected", [
-    ({}, "--xla_cpu_experimental_ynn_fusion_type="),
+    ({}, f"{YNN} {SCHED}"),
     ({"XLA_FLAGS": "--xla_force_host_platform_device_count=4"},
-     "--xla_force_host_platform_device_count=4 --xla_cpu_experimental_ynn_fusion_type="),
-    # The user's own value of the flag is kept as it is.
+     f"--xla_force_host_platform_device_count=4 {YNN} {SCHED}"),
+    # The user's own value of a flag is kept as it is; the other default is still added.
     ({"XLA_FLAGS": "--xla_cpu_experimental_ynn_fusion_type=individual_dot"},
-     "--xla_cpu_experimental_ynn_fusion_type=individual_dot"),
+     f"--xla_cpu_experimental_ynn_fusion_type=individual_dot {SCHED}"),
+    ({"XLA_FLAGS": "--xla_cpu_enable_concurrency_optimized_scheduler=false"},
+     f"--xla_cpu_enable_concurrency_optimized_scheduler=false {YNN}"),
     ({"BOREJAX_XLA_DEFAULTS": "0"}, "<unset>"),
 ])
 def test_xla_cpu_defaults(env, expected):
