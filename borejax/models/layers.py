@@ -188,8 +188,8 @@ def _shifted_depthwise_bwd(k, s, p, res, dy):
     # (BENCHMARKS.md).
     f = dy.shape[-1]
     g = _column_group(w_out)
-    rows = [jnp.stack([_taps(xp, i, j, s, h_out, w_out) * dy for j in range(k)], axis=3)  # (b, h, w, k, f)
-            .reshape(b * h_out, w_out // g, g, k * f).sum(2) for i in range(k)]
+    rows = [_column_partials(jnp.stack([_taps(xp, i, j, s, h_out, w_out) * dy for j in range(k)], axis=3)
+                             .reshape(b, h_out, w_out, k * f), g) for i in range(k)]  # (b·h, w/g, k·f) each
     dk = _sum_partials(jnp.stack(rows, axis=2).reshape(b * h_out, w_out // g, k * k * f))
     dk = dk.reshape(k, k, f)[:, :, None, :]
     # dx[a] = Σ_i dy_dilated[a + p - i] · w[i]: pad the dilated cotangent by k-1-p in front and
@@ -207,8 +207,11 @@ shifted_depthwise.defvjp(_shifted_depthwise_fwd, _shifted_depthwise_bwd)
 
 
 def sum_rows(t: jax.Array) -> jax.Array:
-    """Σ of an NHWC array over N, H and W, without XLA:CPU's slow reduction over major axes:
-    Σ over groups of ≈ 8 columns inside one fusion, then a matmul with a ones vector."""
+    """Σ over all axes but the last, without XLA:CPU's slow reduction over major axes: a matmul
+    with a ones vector; for NHWC arrays first Σ over groups of ≈ 8 columns inside one fusion."""
+    if t.ndim < 3:
+        t = t.reshape(-1, t.shape[-1])
+        return jnp.ones((t.shape[0],), t.dtype) @ t
     return _sum_partials(_column_partials(t, _column_group(t.shape[-2])))
 
 
@@ -290,7 +293,7 @@ def _dense_bwd(res, dy):
     c, f = w.shape
     dy2 = dy.reshape(-1, f)
     dw = jnp.einsum("nc,nf->cf", x.reshape(-1, c), dy2)
-    db = None if no_bias else jnp.ones((dy2.shape[0],), dy.dtype) @ dy2
+    db = None if no_bias else sum_rows(dy2)
     return jnp.einsum("...f,cf->...c", dy, w), dw, db
 
 
@@ -368,8 +371,7 @@ def batch_norm(train: bool, name: str | None = None) -> nn.Module:
 
 
 def _rows_mean(t: jax.Array) -> jax.Array:
-    m = t.size // t.shape[-1]
-    return sum_rows(t) / m if t.ndim >= 3 else jnp.ones((t.shape[0],), t.dtype) @ t / m
+    return sum_rows(t) / (t.size // t.shape[-1])
 
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(3,))
@@ -397,8 +399,8 @@ def _bn_bwd(eps, res, cts):
     dy, dmean, dvar = cts
     m = x.size // x.shape[-1]
     xhat = (x - mean) * rstd
-    dbias = _rows_mean(dy) * m
-    dscale = _rows_mean(dy * xhat) * m
+    dbias = sum_rows(dy)
+    dscale = sum_rows(dy * xhat)
     # d/dx of the normalised output, plus the (usually zero) cotangents of the returned statistics
     dx = (scale * rstd) * (dy - (dbias + xhat * dscale) / m) + (dmean + 2.0 * dvar * (x - mean)) / m
     return dx, dscale, dbias
