@@ -1,17 +1,26 @@
-"""Transparent huge pages for the training process's heap (glibc's `glibc.malloc.hugetlb=1`).
+"""Keep XLA:CPU's per-step temporaries in memory: jemalloc when the system has it, else glibc's
+transparent huge pages (`glibc.malloc.hugetlb=1`).
 
 XLA:CPU allocates an executable's temporaries (6.6 GB for the stage-2 train step at 256x320) with
-malloc on every call and frees them after it. glibc serves blocks that large with a fresh mmap, so
-each step first-touches every page again: 1.7 million page faults per 256x320 step on this
-project's machines, whose cost varies with the host (BENCHMARKS.md, "Train step: page faults, and glibc's huge pages").
-With `glibc.malloc.hugetlb=1` glibc asks the kernel for transparent huge pages on that memory (it
-madvises it), so a step takes about 6,000 faults of 2 MB instead.
+malloc on every call and frees them after it. glibc serves blocks that large with a fresh mmap and
+unmaps them on free, so every step faults all of that memory in again: 1.7 million 4 KB faults per
+256x320 step. On a virtual machine whose balloon reports free pages to the host (this project's
+machines do), memory that stays free for about 2 s is handed back to the host, and touching it
+again runs at under 1 GB/s instead of about 5 (BENCHMARKS.md, "Train step: malloc").
 
-glibc reads its tunables once, at process start, so `python -m borejax.train` restarts itself
-(execve: same process id and arguments) with the tunable added to GLIBC_TUNABLES before anything
-else is imported. It does nothing when the tunable is already set (by that restart or by the
-user), off glibc or Linux, when the kernel has transparent huge pages disabled, or when
-BOREJAX_HUGEPAGES=0.
+- **jemalloc** (`libjemalloc.so.2`, e.g. Debian's `libjemalloc2`), preloaded with
+  `MALLOC_CONF=dirty_decay_ms:-1,muzzy_decay_ms:-1`, keeps freed memory for reuse: after the
+  first step almost no page is faulted again. Peak RSS stays at its high-water mark. Adding
+  `thp:always` made the 256x320 step another 10% faster but compiles 30% slower, so it is left to
+  the user's own MALLOC_CONF.
+- **glibc's huge pages** otherwise: the same memory is faulted in as 2 MB pages, about 6,000
+  faults per step instead of 1.7 million.
+
+The dynamic loader and glibc read these settings at process start only, so `python -m
+borejax.train` restarts itself (execve: same process id and arguments) with them before anything
+else is imported. Environment: `BOREJAX_JEMALLOC=0` skips jemalloc, `BOREJAX_JEMALLOC=PATH` names
+the library; `BOREJAX_HUGEPAGES=0` skips glibc's huge pages. An `LD_PRELOAD` that already holds
+jemalloc, a `MALLOC_CONF` or a `glibc.malloc.hugetlb` tunable the user set are left alone.
 """
 
 from __future__ import annotations
@@ -23,6 +32,11 @@ from typing import Mapping
 
 TUNABLE = "glibc.malloc.hugetlb"
 ENV_VAR = "BOREJAX_HUGEPAGES"
+JEMALLOC_VAR = "BOREJAX_JEMALLOC"
+# Never give freed pages back to the kernel (no decay).
+JEMALLOC_CONF = "dirty_decay_ms:-1,muzzy_decay_ms:-1"
+JEMALLOC_PATHS = tuple(f"{d}/libjemalloc.so.2" for d in (
+    "/usr/lib/x86_64-linux-gnu", "/usr/lib/aarch64-linux-gnu", "/usr/lib64", "/usr/lib", "/usr/local/lib"))
 THP_SETTING = "/sys/kernel/mm/transparent_hugepage/enabled"
 
 
@@ -44,9 +58,23 @@ def _thp_available(path: str = THP_SETTING) -> bool:
         return False
 
 
+def find_jemalloc(environ: Mapping[str, str], paths: tuple[str, ...] = JEMALLOC_PATHS) -> str | None:
+    """The jemalloc library to preload: `BOREJAX_JEMALLOC` if it names one, else the first of
+    `paths` that exists; None when `BOREJAX_JEMALLOC=0` or none is found."""
+    choice = environ.get(JEMALLOC_VAR, "")
+    if choice == "0":
+        return None
+    if choice not in ("", "1"):
+        if not os.path.isfile(choice):
+            raise SystemExit(f"{JEMALLOC_VAR}={choice}: no such file (expected the path of libjemalloc.so.2, "
+                             "or 0 to run without jemalloc)")
+        return choice
+    return next((p for p in paths if os.path.isfile(p)), None)
+
+
 def hugepage_environ(environ: Mapping[str, str], glibc: tuple[int, ...] | None = None,
                      thp: bool | None = None) -> dict[str, str] | None:
-    """The environment to restart with, or None when no restart is wanted.
+    """The environment with glibc's huge-page tunable added, or None when it is not wanted.
 
     A GLIBC_TUNABLES the user set is kept and the tunable appended to it; a value the user gave
     `glibc.malloc.hugetlb` (0 included) is left alone.
@@ -62,13 +90,37 @@ def hugepage_environ(environ: Mapping[str, str], glibc: tuple[int, ...] | None =
     return {**environ, "GLIBC_TUNABLES": f"{tunables}:{TUNABLE}=1" if tunables else f"{TUNABLE}=1"}
 
 
-def restart_with_hugepages() -> None:
-    """Re-executes this Python process with glibc's huge-page tunable set, when that is wanted.
+def restart_environ(environ: Mapping[str, str], jemalloc: str | None | bool = True,
+                    glibc: tuple[int, ...] | None = None, thp: bool | None = None) -> dict[str, str] | None:
+    """The environment to restart with, or None when no restart is wanted.
+
+    `jemalloc`: True looks the library up (`find_jemalloc`); a path or None decides it (tests).
+    """
+    preload = environ.get("LD_PRELOAD", "")
+    if "jemalloc" in preload:  # already restarted, or the user preloads it
+        return None
+    lib = find_jemalloc(environ) if jemalloc is True else jemalloc
+    if lib and platform.system() == "Linux":
+        env = {**environ, "LD_PRELOAD": f"{lib}:{preload}" if preload else lib}
+        env.setdefault("MALLOC_CONF", JEMALLOC_CONF)
+        return env
+    return hugepage_environ(environ, glibc, thp)
+
+
+def allocator(environ: Mapping[str, str] = os.environ) -> str:
+    """What this process runs with, in words: "jemalloc", "glibc, huge pages" or "glibc"."""
+    if "jemalloc" in environ.get("LD_PRELOAD", ""):
+        return "jemalloc"
+    return "glibc, huge pages" if TUNABLE + "=1" in environ.get("GLIBC_TUNABLES", "") else "glibc"
+
+
+def restart_for_xla_memory() -> None:
+    """Re-executes this Python process with jemalloc or glibc's huge pages, when that is wanted.
 
     Call it first thing in a program's `__main__` block, before JAX is imported: the restart
     throws the process image away, so work done before it is lost.
     """
-    env = hugepage_environ(os.environ)  # None off Linux too: no glibc there, or no THP setting
+    env = restart_environ(os.environ)
     if env is None:
         return
     sys.stdout.flush()

@@ -17,10 +17,10 @@ workdir resumes where it stopped, with the same next batch; a finished run exits
 
 from __future__ import annotations
 
-if __name__ == "__main__":  # first, before JAX loads: glibc reads its tunables at start-up only
+if __name__ == "__main__":  # first, before JAX loads: the loader and glibc read their settings at start-up only
     from borejax import hostmem
 
-    hostmem.restart_with_hugepages()
+    hostmem.restart_for_xla_memory()
 
 import json
 import math
@@ -40,7 +40,7 @@ from jax.sharding import NamedSharding, PartitionSpec as P
 from tqdm import tqdm
 
 from borejax import checkpoint as bj_checkpoint
-from borejax import losses, metrics, steps
+from borejax import hostmem, losses, metrics, steps
 from borejax.models import DepthNet, PoseNet, SegNet, init_variables
 
 PyTree = Any
@@ -476,6 +476,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
         (workdir / "config.json").write_text(config.to_json_best_effort(indent=2))
     root = dataset_root(config)
     print(f"dataset: {root}", flush=True)
+    print(f"malloc: {hostmem.allocator()} (borejax/hostmem.py)", flush=True)
     mesh = make_mesh()
     logger = Logger(workdir)
     results: dict[str, dict] = {}

@@ -1,5 +1,5 @@
 """`import borejax` sets its XLA:CPU default flags unless the user has chosen otherwise; `python -m
-borejax.train` restarts itself with glibc's huge pages for malloc (borejax/hostmem.py)."""
+borejax.train` restarts itself with jemalloc or glibc's huge pages for malloc (borejax/hostmem.py)."""
 
 import os
 import subprocess
@@ -50,12 +50,38 @@ def test_hugepage_environ():
     assert hostmem.hugepage_environ({}, glibc=(2, 36), thp=False) is None  # kernel THP "never"
 
 
-# After `restart_with_hugepages()` (as `python -m borejax.train` calls it first), counts the page
+def test_restart_environ(tmp_path):
+    from borejax import hostmem
+
+    lib = str(tmp_path / "libjemalloc.so.2")
+    assert hostmem.restart_environ({"A": "1"}, jemalloc=lib) == \
+        {"A": "1", "LD_PRELOAD": lib, "MALLOC_CONF": hostmem.JEMALLOC_CONF}
+    # The user's preloads come after it; their own MALLOC_CONF is kept.
+    env = hostmem.restart_environ({"LD_PRELOAD": "libx.so", "MALLOC_CONF": "narenas:2"}, jemalloc=lib)
+    assert env["LD_PRELOAD"] == f"{lib}:libx.so" and env["MALLOC_CONF"] == "narenas:2"
+    assert hostmem.restart_environ({"LD_PRELOAD": "/opt/libjemalloc.so"}, jemalloc=lib) is None  # done already
+    # Without jemalloc: glibc's huge pages, by hugepage_environ's rules.
+    assert hostmem.restart_environ({}, jemalloc=None, glibc=(2, 36), thp=True) == {"GLIBC_TUNABLES": "glibc.malloc.hugetlb=1"}
+    assert hostmem.restart_environ({}, jemalloc=None, glibc=(2, 34), thp=True) is None
+
+    assert hostmem.find_jemalloc({}, paths=(str(tmp_path / "missing.so"), lib)) is None
+    open(lib, "w").close()
+    assert hostmem.find_jemalloc({}, paths=(str(tmp_path / "missing.so"), lib)) == lib
+    assert hostmem.find_jemalloc({"BOREJAX_JEMALLOC": "0"}, paths=(lib,)) is None
+    assert hostmem.find_jemalloc({"BOREJAX_JEMALLOC": lib}, paths=()) == lib
+    with pytest.raises(SystemExit, match="BOREJAX_JEMALLOC=/nonexistent/libjemalloc.so.2: no such file"):
+        hostmem.find_jemalloc({"BOREJAX_JEMALLOC": "/nonexistent/libjemalloc.so.2"})
+    assert hostmem.allocator({"LD_PRELOAD": lib}) == "jemalloc"
+    assert hostmem.allocator({"GLIBC_TUNABLES": "glibc.malloc.hugetlb=1"}) == "glibc, huge pages"
+    assert hostmem.allocator({}) == "glibc"
+
+
+# After `restart_for_xla_memory()` (as `python -m borejax.train` calls it first), counts the page
 # faults of calls to a jitted function with a 128 MB temporary, which XLA:CPU allocates anew each call.
-HUGEPAGES = """
+RESTARTED = """
 import os, resource
 from borejax import hostmem
-hostmem.restart_with_hugepages()
+hostmem.restart_for_xla_memory()
 import jax, jax.numpy as jnp
 x = jnp.ones((1 << 22, 8), jnp.float32)
 w = jnp.ones((8, 8), jnp.float32)
@@ -66,8 +92,22 @@ for _ in range(4):
     before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
     f(x, w).block_until_ready()
     faults.append(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
-print(os.getpid(), os.environ.get("GLIBC_TUNABLES", "-"), temp // 4096, *faults[1:])
+print(os.getpid(), repr(hostmem.allocator()), temp // 4096, *faults[1:])
 """
+
+
+def _run_restarted(**env):
+    drop = ("GLIBC_TUNABLES", "LD_PRELOAD", "MALLOC_CONF", "BOREJAX_HUGEPAGES", "BOREJAX_JEMALLOC")
+    full = {k: v for k, v in os.environ.items() if k not in drop}
+    proc = subprocess.Popen([sys.executable, "-c", RESTARTED], env=dict(full, **env), stdout=subprocess.PIPE, text=True)
+    out = proc.communicate(timeout=300)[0]
+    assert proc.returncode == 0
+    pid, rest = out.split(" ", 1)
+    name, numbers = rest.rsplit("'", 1)
+    assert int(pid) == proc.pid  # restarted in place: same process
+    pages, *faults = (int(v) for v in numbers.split())
+    assert pages > 30_000
+    return name.strip("'"), pages, faults
 
 
 def _hugepages_unavailable() -> bool:
@@ -78,16 +118,20 @@ def _hugepages_unavailable() -> bool:
 
 @pytest.mark.skipif(_hugepages_unavailable(), reason="needs Linux, glibc >= 2.35 and kernel THP not 'never'")
 def test_restart_with_hugepages_cuts_page_faults():
-    def run(**env):
-        full = {k: v for k, v in os.environ.items() if k not in ("GLIBC_TUNABLES", "BOREJAX_HUGEPAGES")}
-        proc = subprocess.Popen([sys.executable, "-c", HUGEPAGES], env=dict(full, **env), stdout=subprocess.PIPE,
-                                text=True)
-        out = proc.communicate(timeout=300)[0].split()
-        assert proc.returncode == 0
-        return proc.pid, int(out[0]), out[1], int(out[2]), [int(v) for v in out[3:]]
+    name, pages, faults = _run_restarted(BOREJAX_JEMALLOC="0")
+    assert name == "glibc, huge pages" and max(faults) < pages // 10, (faults, pages)  # at least 10x fewer
+    name, pages, faults = _run_restarted(BOREJAX_JEMALLOC="0", BOREJAX_HUGEPAGES="0")
+    assert name == "glibc" and min(faults) > pages // 2, (faults, pages)  # a fault per 4 KB page
 
-    popen_pid, pid, tunables, pages, faults = run()
-    assert pid == popen_pid and tunables == "glibc.malloc.hugetlb=1"  # restarted in place, tunable set
-    assert pages > 30_000 and max(faults) < pages // 10, (faults, pages)  # at least 10x fewer
-    popen_pid, pid, tunables, pages, faults = run(BOREJAX_HUGEPAGES="0")
-    assert tunables == "-" and min(faults) > pages // 2, (faults, pages)  # a fault per 4 KB page
+
+def _jemalloc_missing() -> bool:
+    from borejax import hostmem
+
+    return hostmem.find_jemalloc({}) is None
+
+
+@pytest.mark.skipif(_jemalloc_missing(), reason="needs libjemalloc.so.2 (Debian: apt-get install libjemalloc2)")
+def test_restart_with_jemalloc_keeps_temporaries():
+    # Found on the system, jemalloc is the default; the freed temporary is reused, not faulted in again.
+    name, pages, faults = _run_restarted()
+    assert name == "jemalloc" and max(faults) < pages // 100, (faults, pages)

@@ -33,6 +33,7 @@ SECTIONS = {
     "onnx": "benchlib.onnx",
     "train": "benchlib.train",
     "learn": "benchlib.learn",
+    "hostmem": "benchlib.hostmem",
 }
 
 

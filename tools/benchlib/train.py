@@ -5,7 +5,8 @@ its flags once per process).
 
   python tools/bench.py train                                  # 256x320 and 128x160, batch 4, 3 frames
   python tools/bench.py train --xla-flags "" "--xla_cpu_use_onednn=true"
-  BOREJAX_HUGEPAGES=0 python tools/bench.py train   # without glibc's huge pages (borejax/hostmem.py)
+  BOREJAX_JEMALLOC=0 python tools/bench.py train    # glibc malloc, not jemalloc (borejax/hostmem.py)
+  BOREJAX_JEMALLOC=0 BOREJAX_HUGEPAGES=0 python tools/bench.py train   # glibc, 4 KB pages
 """
 
 from __future__ import annotations
@@ -33,7 +34,7 @@ COLUMNS = [
     ("xla_temp_mb", "XLA temp MB"),
     ("peak_rss_mb", "peak RSS MB"),
     ("faults_per_step", "page faults/step"),
-    ("hugepages", "glibc huge pages"),
+    ("malloc", "malloc"),
     ("device", "device"),
 ]
 
@@ -97,7 +98,7 @@ def measure(size: str, batch: int, iters: int, encoder: str) -> dict:
         jax.block_until_ready(m)
         if i:  # the first call pays for the executable's first run
             times.append(time.perf_counter() - t0)
-            # XLA:CPU allocates the temporaries on every call; glibc maps them afresh (BENCHMARKS.md)
+            # XLA:CPU allocates the temporaries on every call; glibc maps them afresh (borejax/hostmem.py)
             faults.append(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - f0)
     med = float(np.median(times))
     return {"size": size, "batch": batch["tgt_img"].shape[0], "median_s": round(med, 3),
@@ -105,7 +106,7 @@ def measure(size: str, batch: int, iters: int, encoder: str) -> dict:
             "iters": iters, "compile_s": round(compile_s, 1), "xla_temp_mb": round(temp_mb, 1),
             "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
             "faults_per_step": int(np.median(faults)),
-            "hugepages": hostmem.TUNABLE + "=1" in os.environ.get("GLIBC_TUNABLES", ""),
+            "malloc": hostmem.allocator(),
             "device": str(jax.devices()[0].device_kind), "loss": float(m["loss"]),
             # what XLA ran with: the requested set plus what `import borejax` added to it
             "xla_flags": os.environ.get("XLA_FLAGS", "") or "(none)"}
@@ -122,7 +123,7 @@ def run(args) -> dict:
     for flags in flag_sets:
         for size in sizes:
             env = dict(os.environ, XLA_FLAGS=flags)
-            env = hostmem.hugepage_environ(env) or env  # the process `python -m borejax.train` runs as
+            env = hostmem.restart_environ(env) or env  # the process `python -m borejax.train` runs as
             cmd = [sys.executable, os.path.join(os.path.dirname(os.path.dirname(__file__)), "bench.py"), "train",
                    "--one", size, "--batch", str(args.batch), "--iters", str(iters), "--encoder", args.encoder]
             res = subprocess.run(cmd, env=env, capture_output=True, text=True)
