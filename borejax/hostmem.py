@@ -25,6 +25,7 @@ jemalloc, a `MALLOC_CONF` or a `glibc.malloc.hugetlb` tunable the user set are l
 
 from __future__ import annotations
 
+import ctypes
 import os
 import platform
 import sys
@@ -97,9 +98,12 @@ def restart_environ(environ: Mapping[str, str], jemalloc: str | None | bool = Tr
     `jemalloc`: True looks the library up (`find_jemalloc`); a path or None decides it (tests).
     """
     preload = environ.get("LD_PRELOAD", "")
-    if "jemalloc" in preload:  # already restarted, or the user preloads it
+    entries = preload.replace(" ", ":").split(":")  # ld.so takes both separators
+    if any("jemalloc" in os.path.basename(e) for e in entries):  # already restarted, or the user's
         return None
     lib = find_jemalloc(environ) if jemalloc is True else jemalloc
+    if lib in entries:  # restarted with a library named otherwise (BOREJAX_JEMALLOC=PATH)
+        return None
     if lib and platform.system() == "Linux":
         env = {**environ, "LD_PRELOAD": f"{lib}:{preload}" if preload else lib}
         env.setdefault("MALLOC_CONF", JEMALLOC_CONF)
@@ -107,11 +111,14 @@ def restart_environ(environ: Mapping[str, str], jemalloc: str | None | bool = Tr
     return hugepage_environ(environ, glibc, thp)
 
 
-def allocator(environ: Mapping[str, str] = os.environ) -> str:
-    """What this process runs with, in words: "jemalloc", "glibc, huge pages" or "glibc"."""
-    if "jemalloc" in environ.get("LD_PRELOAD", ""):
-        return "jemalloc"
-    return "glibc, huge pages" if TUNABLE + "=1" in environ.get("GLIBC_TUNABLES", "") else "glibc"
+def allocator() -> str:
+    """What this process's malloc is, in words: "jemalloc", "glibc, huge pages" or "glibc"."""
+    try:
+        if hasattr(ctypes.CDLL(None), "mallctl"):  # jemalloc's control call: it is loaded
+            return "jemalloc"
+    except OSError:  # no dynamic symbol table to look in
+        pass
+    return "glibc, huge pages" if TUNABLE + "=1" in os.environ.get("GLIBC_TUNABLES", "") else "glibc"
 
 
 def restart_for_xla_memory() -> None:
