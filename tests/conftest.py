@@ -6,6 +6,11 @@ import pathlib
 import numpy as np
 import pytest
 
+# The `python -m borejax.train` runs in these tests are tiny and compile-bound: under jemalloc the
+# suite took 847-882 s against 780 s without (BENCHMARKS.md), so they keep glibc malloc. The
+# jemalloc restart has its own test (test_package.py), which drops this setting.
+os.environ.setdefault("BOREJAX_JEMALLOC", "0")
+
 GOLDEN_DIR = pathlib.Path(
     os.environ.get("BOREJAX_GOLDEN", pathlib.Path(__file__).resolve().parents[2] / "shared" / "golden")
 )
