@@ -1,6 +1,7 @@
 """`import borejax` sets its XLA:CPU default flags unless the user has chosen otherwise; `python -m
 borejax.train` restarts itself with jemalloc or glibc's huge pages for malloc (borejax/hostmem.py)."""
 
+import json
 import os
 import subprocess
 import sys
@@ -80,7 +81,7 @@ def test_restart_environ(tmp_path):
 # After `restart_for_xla_memory()` (as `python -m borejax.train` calls it first), counts the page
 # faults of calls to a jitted function with a 128 MB temporary, which XLA:CPU allocates anew each call.
 RESTARTED = """
-import os, resource
+import json, os, resource
 from borejax import hostmem
 hostmem.restart_for_xla_memory()
 import jax, jax.numpy as jnp
@@ -93,7 +94,7 @@ for _ in range(8):
     before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
     f(x, w).block_until_ready()
     faults.append(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
-print(os.getpid(), repr(hostmem.allocator()), temp // 4096, *faults[1:])
+print(json.dumps([os.getpid(), hostmem.allocator(), temp // 4096, faults[1:]]))
 """
 
 
@@ -103,12 +104,10 @@ def _run_restarted(**env):
     proc = subprocess.Popen([sys.executable, "-c", RESTARTED], env=dict(full, **env), stdout=subprocess.PIPE, text=True)
     out = proc.communicate(timeout=300)[0]
     assert proc.returncode == 0
-    pid, rest = out.split(" ", 1)
-    name, numbers = rest.rsplit("'", 1)
-    assert int(pid) == proc.pid  # restarted in place: same process
-    pages, *faults = (int(v) for v in numbers.split())
+    pid, name, pages, faults = json.loads(out)
+    assert pid == proc.pid  # restarted in place: same process
     assert pages > 30_000
-    return name.strip("'"), pages, faults
+    return name, pages, faults
 
 
 def _hugepages_unavailable() -> bool:
