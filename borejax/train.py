@@ -552,9 +552,38 @@ def main(argv=None) -> int:
     except (TrainingError, ValueError, FileNotFoundError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    for stage, r in results.items():
-        print(f"{stage}: best {r.get('best_metric')} (epoch {r.get('best_epoch')})")
+    for line in summary_lines(results, pathlib.Path(flags_.workdir).expanduser().resolve()):
+        print(line)
     return 0
+
+
+def summary_lines(results: dict, workdir: pathlib.Path) -> list[str]:
+    """The end-of-run summary: each stage's best validation AbsRel, and which weights export/
+    holds. Stage 2 can end worse than the stage-1 weights it started from (its one short epoch
+    on the synthetic default); the export still holds stage 2's best, as the paper's final
+    model is, so the summary says where the better stage-1 weights are."""
+    lines = []
+    for stage, r in results.items():
+        if stage == "teacher":
+            lines.append(f"teacher: {r.get('steps')} steps (segmentation; no depth validation)")
+            continue
+        best = r.get("best_metric")
+        if best is None:
+            lines.append(f"{stage}: {r.get('steps')} steps, no validation AbsRel")
+            continue
+        line = f"{stage}: best validation AbsRel {best:.4f} (epoch {r.get('best_epoch')})"
+        untrained = (r.get("untrained_val") or {}).get("abs_rel")
+        if untrained is not None:
+            line += f"; untrained {untrained:.4f}"
+        lines.append(line)
+    last = next((s for s in ("stage2", "stage1") if s in results), None)
+    if last:
+        lines.append(f"export: {workdir / 'export'} holds {last}/best")
+        s1, s2 = (results.get(s, {}).get("best_metric") for s in ("stage1", "stage2"))
+        if last == "stage2" and s1 is not None and s2 is not None and s1 < s2:
+            lines.append(f"note: stage 1's best ({s1:.4f}) beat stage 2's ({s2:.4f}) on validation; "
+                         f"its weights are in {workdir / 'stage1' / 'best'}")
+    return lines
 
 
 if __name__ == "__main__":

@@ -98,9 +98,30 @@ def test_finished_run_started_again_exits_without_training(smoke_run, capsys):
     out = capsys.readouterr().out
     assert rc == 0
     assert out.count("already finished") == 3
+    assert "stage1: best validation AbsRel" in out and "; untrained " in out
+    assert f"export: {smoke_run['workdir'].resolve() / 'export'} holds stage2/best" in out
     assert elapsed < max(20.0, 0.25 * smoke_run["seconds"])
     for a, b in zip(before, _final_params(smoke_run["workdir"])):
         np.testing.assert_array_equal(a, b)
+
+
+def test_summary_says_when_stage1_beat_stage2(tmp_path):
+    from borejax.train import summary_lines
+
+    results = {"teacher": {"steps": 60, "best_metric": None},
+               "stage1": {"steps": 170, "best_metric": 0.2230, "best_epoch": 3, "untrained_val": {"abs_rel": 0.2414}},
+               "stage2": {"steps": 50, "best_metric": 0.2278, "best_epoch": 1}}
+    lines = summary_lines(results, tmp_path)
+    assert lines[:3] == ["teacher: 60 steps (segmentation; no depth validation)",
+                         "stage1: best validation AbsRel 0.2230 (epoch 3); untrained 0.2414",
+                         "stage2: best validation AbsRel 0.2278 (epoch 1)"]
+    assert lines[3] == f"export: {tmp_path / 'export'} holds stage2/best"
+    assert lines[4].startswith("note: stage 1's best (0.2230) beat stage 2's (0.2278)")
+    assert str(tmp_path / "stage1" / "best") in lines[4]
+    results["stage2"]["best_metric"] = 0.2200
+    assert not any(x.startswith("note:") for x in summary_lines(results, tmp_path))
+    only1 = summary_lines({"stage1": results["stage1"]}, tmp_path)
+    assert only1[-1] == f"export: {tmp_path / 'export'} holds stage1/best"
 
 
 @SMOKE_GROUP
