@@ -271,6 +271,29 @@ def test_masked_lower_median():
     assert float(L.masked_lower_median(x, jnp.zeros_like(mask))[0, 0, 0, 0]) == 1.0  # empty → 1
 
 
+def test_masked_lower_median_matches_sorting():
+    """The sort-free search against numpy's sort: negative values, ties, +-0, extremes, one valid pixel."""
+    rng = np.random.default_rng(3)
+    x = rng.normal(0.0, 3.0, (6, 9, 11, 1)).astype(np.float32)
+    x[1] = np.round(x[1])  # many ties
+    x[2, :3] = 0.0
+    x[2, 3:5] = -0.0
+    x[3, 0, :4, 0] = [np.finfo(np.float32).max, -np.finfo(np.float32).max, 1e-45, -1e-45]
+    mask = rng.uniform(size=x.shape) < 0.7
+    mask[4] = False
+    mask[4, 5, 6] = True  # one valid pixel
+    mask[5] = True
+    got = np.asarray(jax.jit(L.masked_lower_median)(jnp.asarray(x), jnp.asarray(mask)))[:, 0, 0, 0]
+    for i in range(6):
+        vals = np.sort(x[i][mask[i]])
+        assert got[i] == vals[(len(vals) - 1) // 2], i
+    # The gradient is one-hot at the pixel that holds the median (distinct values here).
+    xd = jnp.asarray(rng.permutation(x[0].size).reshape(1, 9, 11, 1).astype(np.float32))
+    grad = np.asarray(jax.grad(lambda v: L.masked_lower_median(v, jnp.asarray(mask[:1]))[0, 0, 0, 0])(xd))
+    med = float(L.masked_lower_median(xd, jnp.asarray(mask[:1]))[0, 0, 0, 0])
+    np.testing.assert_array_equal(grad, (np.asarray(xd) == med).astype(np.float32))
+
+
 def test_mean_on_mask_rule():
     values = jnp.arange(200.0)
     assert float(L.mean_on_mask(values, values < 100)) == 0.0  # 100 pixels is not more than 100

@@ -74,18 +74,34 @@ def sobel_magnitude(x: Array) -> Array:
     return safe_sqrt(gx * gx + gy * gy)
 
 
+def _order_keys(x: Array) -> Array:
+    """float32 -> uint32 keys in the same order (negative floats flipped, positive ones offset)."""
+    bits = jax.lax.bitcast_convert_type(x.astype(jnp.float32), jnp.uint32)
+    return jnp.where(bits >> 31 == 1, ~bits, bits | jnp.uint32(1 << 31))
+
+
 def masked_lower_median(x: Array, mask: Array) -> Array:
     """Per-image lower median of ``x`` (B, H, W, 1) over ``mask`` (bool), (B, 1, 1, 1); 1 if empty.
 
-    Fixed-size under jit: masked-out values are sorted to the end as +inf and the element at
-    index (n − 1) // 2 is taken. The result is differentiable in x (the gradient goes to the
-    selected pixel).
+    The value at index (n − 1) // 2 of the n valid values in sorted order, found without sorting:
+    masked-out values become +inf, and a bitwise search over order-preserving integer keys finds
+    the smallest key with more than (n − 1) // 2 keys at or below it (32 counting passes).
+    XLA:CPU's sort took 12x longer (106 against 8.6 ms at 4x256x320, forward+backward;
+    BENCHMARKS.md). The result is differentiable in x: the gradient goes to the selected pixel,
+    the first in raster order if several hold the median value.
     """
     b = x.shape[0]
     flat = jnp.where(mask, x, jnp.inf).reshape(b, -1)
     count = jnp.sum(mask.reshape(b, -1), axis=1)
-    idx = jnp.maximum(count - 1, 0) // 2
-    med = jnp.take_along_axis(jnp.sort(flat, axis=1), idx[:, None], axis=1)[:, 0]
+    idx = (jnp.maximum(count - 1, 0) // 2).astype(jnp.uint32)
+    keys = _order_keys(jax.lax.stop_gradient(flat))
+    key = jnp.zeros((b,), jnp.uint32)
+    for bit in range(31, -1, -1):
+        cand = key | jnp.uint32(1 << bit)
+        below = jnp.sum(keys < cand[:, None], axis=1, dtype=jnp.uint32)
+        key = jnp.where(below <= idx, cand, key)  # at most idx values lie below: the median is >= cand
+    first = jnp.argmax(keys == key[:, None], axis=1)
+    med = jnp.take_along_axis(flat, first[:, None], axis=1)[:, 0]
     return jnp.where(count > 0, med, 1.0).reshape(b, 1, 1, 1)
 
 
