@@ -489,11 +489,16 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
             results[s] = run_stage(s, config, workdir, root, mesh, logger, init)
     finally:
         logger.close()
-    last_depth = next((s for s in ("stage2", "stage1") if s in results), None)
+    last_depth = exported_stage(results)
     if last_depth and jax.process_index() == 0:
         _export_final(workdir / last_depth / "best", workdir / "export")
         plot_curves(workdir)
     return results
+
+
+def exported_stage(results: dict) -> str | None:
+    """The stage whose best weights go to workdir/export: the last depth stage that ran."""
+    return next((s for s in ("stage2", "stage1") if s in results), None)
 
 
 def _stage2_start(config, workdir: pathlib.Path):
@@ -576,7 +581,7 @@ def summary_lines(results: dict, workdir: pathlib.Path) -> list[str]:
         if untrained is not None:
             line += f"; untrained {untrained:.4f}"
         lines.append(line)
-    last = next((s for s in ("stage2", "stage1") if s in results), None)
+    last = exported_stage(results)
     if last:
         lines.append(f"export: {workdir / 'export'} holds {last}/best")
         s1, s2 = (results.get(s, {}).get("best_metric") for s in ("stage1", "stage2"))
