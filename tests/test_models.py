@@ -370,3 +370,26 @@ def test_activations_and_normalize():
     img = jnp.full((1, 2, 2, 3), 0.5)
     expected = (0.5 - np.array(layers.IMAGENET_MEAN)) / np.array(layers.IMAGENET_STD)
     np.testing.assert_allclose(normalize_image(img)[0, 0, 0], expected, rtol=1e-6)
+
+
+@pytest.mark.parametrize("size", [(8, 10), (7, 9), (2, 2)])
+def test_max_pool_vjp_matches_autodiff(size):
+    """`layers.max_pool3x3_s2` and its written-out VJP against nn.max_pool and autodiff, on
+    values drawn from 4 levels so that windows hold tied maxima (after ReLU most do), and at
+    odd sizes where the last window hangs over the padding."""
+    x = jnp.asarray(np.random.default_rng(1).integers(0, 4, (3, *size, 5)).astype(np.float32))
+    w = jax.random.normal(jax.random.PRNGKey(2), (3, (size[0] + 1) // 2, (size[1] + 1) // 2, 5))
+
+    def ref(x):
+        return nn.max_pool(x, (3, 3), strides=(2, 2), padding=((1, 1), (1, 1)))
+
+    np.testing.assert_array_equal(layers.max_pool3x3_s2(x), ref(x))
+    g_new = jax.grad(lambda x: jnp.sum(layers.max_pool3x3_s2(x) * w))(x)
+    g_ref = jax.grad(lambda x: jnp.sum(ref(x) * w))(x)
+    # The same inputs receive gradient (ties go to the same element) ...
+    np.testing.assert_array_equal(g_new != 0, g_ref != 0)
+    # ... and the same sums (an input that is the maximum of several windows adds their
+    # cotangents in another order).
+    np.testing.assert_allclose(g_new, g_ref, rtol=1e-6, atol=1e-6)
+    # Every output's cotangent lands on exactly one input.
+    np.testing.assert_allclose(jnp.sum(g_new), jnp.sum(w), rtol=1e-5)

@@ -215,6 +215,50 @@ def sum_rows(t: jax.Array) -> jax.Array:
     return _sum_partials(_column_partials(t, _column_group(t.shape[-2])))
 
 
+def _max_pool_taps(x: jax.Array):
+    """-inf padded x and the (h_out, w_out) of a 3x3, stride-2, padding-1 max pool."""
+    xp = jax.lax.pad(x, jnp.array(-jnp.inf, x.dtype), ((0, 0, 0), (1, 1, 0), (1, 1, 0), (0, 0, 0)))
+    return xp, (x.shape[1] - 1) // 2 + 1, (x.shape[2] - 1) // 2 + 1
+
+
+@jax.custom_vjp
+def max_pool3x3_s2(x: jax.Array) -> jax.Array:
+    """ResNet's stem max pool (3x3, stride 2, padding 1, NHWC), the same values as nn.max_pool.
+
+    Its gradient is written out: each output's cotangent goes to the first maximum of its window
+    in raster order (what autodiff's select-and-scatter picks), built from 9 strided slices and
+    9 interior-padded adds that XLA fuses. XLA:CPU's own VJP is a variadic reduce-window with
+    four int32 index arrays and a scatter: about 65 ms of the 128x160 train step (BENCHMARKS.md).
+    """
+    return jax.lax.reduce_window(x, jnp.array(-jnp.inf, x.dtype), jax.lax.max, (1, 3, 3, 1), (1, 2, 2, 1),
+                                 ((0, 0), (1, 1), (1, 1), (0, 0)))
+
+
+def _max_pool_fwd(x):
+    y = max_pool3x3_s2(x)
+    return y, (x, y)
+
+
+def _max_pool_bwd(res, dy):
+    x, y = res
+    xp, h_out, w_out = _max_pool_taps(x)
+    hp, wp = xp.shape[1], xp.shape[2]
+    taken = jnp.zeros(y.shape, bool)
+    dxp = None
+    for i in range(3):
+        for j in range(3):
+            hit = (_taps(xp, i, j, 2, h_out, w_out) == y) & ~taken
+            taken = taken | hit
+            # Interior padding 1 puts output (a, b)'s share at padded input (i + 2a, j + 2b).
+            part = jax.lax.pad(jnp.where(hit, dy, jnp.zeros((), dy.dtype)), jnp.zeros((), dy.dtype), (
+                (0, 0, 0), (i, hp - i - 2 * h_out + 1, 1), (j, wp - j - 2 * w_out + 1, 1), (0, 0, 0)))
+            dxp = part if dxp is None else dxp + part
+    return (dxp[:, 1:-1, 1:-1, :],)
+
+
+max_pool3x3_s2.defvjp(_max_pool_fwd, _max_pool_bwd)
+
+
 @jax.custom_vjp
 def add_bias(y: jax.Array, b: jax.Array) -> jax.Array:
     """y + b over the last axis; the bias gradient is `sum_rows` of the cotangent."""

@@ -7,7 +7,7 @@ import jax
 import jax.numpy as jnp
 
 from borejax.models import layers
-from borejax.models.layers import batch_norm, conv, relu
+from borejax.models.layers import batch_norm, conv, max_pool3x3_s2, relu
 
 POSE_SCALE = 0.01  # the head's output is scaled down so initial poses are near identity
 
@@ -37,7 +37,7 @@ class ResNet18(nn.Module):
         x = conv(64, 7, stride=2, use_bias=False, name="conv1")(x)
         x = relu(batch_norm(train, name="bn1")(x))
         features = [x]
-        x = nn.max_pool(x, (3, 3), strides=(2, 2), padding=((1, 1), (1, 1)))
+        x = max_pool3x3_s2(x)
         for k, (width, stride) in enumerate(((64, 1), (128, 2), (256, 2), (512, 2)), start=1):
             x = BasicBlock(width, stride, name=f"layer{k}_0")(x, train)
             x = BasicBlock(width, 1, name=f"layer{k}_1")(x, train)
