@@ -393,3 +393,12 @@ def test_max_pool_vjp_matches_autodiff(size):
     np.testing.assert_allclose(g_new, g_ref, rtol=1e-6, atol=1e-6)
     # Every output's cotangent lands on exactly one input.
     np.testing.assert_allclose(jnp.sum(g_new), jnp.sum(w), rtol=1e-5)
+
+
+def test_materialized_is_exact():
+    """The identity matmul that makes XLA store the depthwise cotangent returns it unchanged,
+    over a wide range of magnitudes (a matmul that rounded or flushed would differ)."""
+    rng = np.random.default_rng(3)
+    t = rng.normal(size=(2, 5, 7, 24)) * 10.0 ** rng.integers(-30, 30, size=(2, 5, 7, 24))
+    t = jnp.asarray(t.astype(np.float32))
+    np.testing.assert_array_equal(jax.jit(layers._materialized)(t), t)

@@ -175,8 +175,19 @@ def _sum_partials(part: jax.Array) -> jax.Array:
     return (ones @ part.reshape(part.shape[0], -1)).reshape(part.shape[1], -1).sum(0)
 
 
+def _materialized(t: jax.Array) -> jax.Array:
+    """t itself (exactly: each output is one product by 1 plus zeros), as the output of a matmul
+    with the identity. XLA:CPU does not fuse across a dot, so t is computed once and stored.
+    Without it, XLA fuses t's element-wise producer (for the CPE convs, the LayerNorm backward and
+    the sum of the branches' cotangents) into each consumer and recomputes it for every tap: the
+    CPE kernel gradients took 8% of the traced 256x320 train step, 3.7% with this (BENCHMARKS.md).
+    jax.lax.optimization_barrier does not help; XLA:CPU removes it before fusion."""
+    return t @ jnp.eye(t.shape[-1], dtype=t.dtype)
+
+
 def _shifted_depthwise_bwd(k, s, p, res, dy):
     x, kernel = res
+    dy = _materialized(dy)  # read k² times below
     b, h, w, c = x.shape
     mult = kernel.shape[-1] // c
     h_out, w_out = dy.shape[1], dy.shape[2]
