@@ -180,7 +180,7 @@ def _materialized(t: jax.Array) -> jax.Array:
     with the identity. XLA:CPU does not fuse across a dot, so t is computed once and stored.
     Without it, XLA fuses t's element-wise producer (for the CPE convs, the LayerNorm backward and
     the sum of the branches' cotangents) into each consumer and recomputes it for every tap: the
-    CPE kernel gradients took 8% of the traced 256x320 train step, 3.7% with this (BENCHMARKS.md).
+    CPE ops took 8.3% of the traced 256x320 train step, 3.7% with this (BENCHMARKS.md).
     jax.lax.optimization_barrier does not help; XLA:CPU removes it before fusion."""
     return t @ jnp.eye(t.shape[-1], dtype=t.dtype)
 
@@ -226,12 +226,6 @@ def sum_rows(t: jax.Array) -> jax.Array:
     return _sum_partials(_column_partials(t, _column_group(t.shape[-2])))
 
 
-def _max_pool_taps(x: jax.Array):
-    """-inf padded x and the (h_out, w_out) of a 3x3, stride-2, padding-1 max pool."""
-    xp = jax.lax.pad(x, jnp.array(-jnp.inf, x.dtype), ((0, 0, 0), (1, 1, 0), (1, 1, 0), (0, 0, 0)))
-    return xp, (x.shape[1] - 1) // 2 + 1, (x.shape[2] - 1) // 2 + 1
-
-
 @jax.custom_vjp
 def max_pool3x3_s2(x: jax.Array) -> jax.Array:
     """ResNet's stem max pool (3x3, stride 2, padding 1, NHWC), the same values as nn.max_pool.
@@ -239,10 +233,9 @@ def max_pool3x3_s2(x: jax.Array) -> jax.Array:
     Its gradient is written out: each output's cotangent goes to the first maximum of its window
     in raster order (what autodiff's select-and-scatter picks), built from 9 strided slices and
     9 interior-padded adds that XLA fuses. XLA:CPU's own VJP is a variadic reduce-window with
-    four int32 index arrays and a scatter: about 65 ms of the 128x160 train step (BENCHMARKS.md).
+    four int32 index arrays and a scatter: about 68 ms of the 128x160 train step (BENCHMARKS.md).
     """
-    return jax.lax.reduce_window(x, jnp.array(-jnp.inf, x.dtype), jax.lax.max, (1, 3, 3, 1), (1, 2, 2, 1),
-                                 ((0, 0), (1, 1), (1, 1), (0, 0)))
+    return nn.max_pool(x, (3, 3), strides=(2, 2), padding=((1, 1), (1, 1)))
 
 
 def _max_pool_fwd(x):
@@ -252,8 +245,8 @@ def _max_pool_fwd(x):
 
 def _max_pool_bwd(res, dy):
     x, y = res
-    xp, h_out, w_out = _max_pool_taps(x)
-    hp, wp = xp.shape[1], xp.shape[2]
+    xp = jax.lax.pad(x, jnp.array(-jnp.inf, x.dtype), ((0, 0, 0), (1, 1, 0), (1, 1, 0), (0, 0, 0)))
+    h_out, w_out, hp, wp = y.shape[1], y.shape[2], xp.shape[1], xp.shape[2]
     taken = jnp.zeros(y.shape, bool)
     dxp = None
     for i in range(3):
