@@ -34,6 +34,7 @@ SECTIONS = {
     "train": "benchlib.train",
     "learn": "benchlib.learn",
     "hostmem": "benchlib.hostmem",
+    "profile": "benchlib.profile",
 }
 
 

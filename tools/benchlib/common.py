@@ -58,12 +58,28 @@ def matmul_peak_gflops(n: int = 2048, *, iters: int = 10) -> float:
     return 2.0 * n**3 / (stats["median_ms"] * 1e-3) / 1e9
 
 
+def cpu_model() -> str:
+    """The CPU's model name and the vector ISA that sets its float32 and bfloat16 peak, from
+    /proc/cpuinfo: this machine kind has been both an AVX-512/AMX Xeon and an AVX2-only EPYC,
+    about 2x apart in matmul speed, so a step time means little without it."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            info = f.read()
+    except OSError:
+        return platform.processor() or platform.machine()
+    model = next((ln.split(":", 1)[1].strip() for ln in info.splitlines() if ln.startswith("model name")), "")
+    flags = next((ln.split(":", 1)[1].split() for ln in info.splitlines() if ln.startswith("flags")), [])
+    isa = [f for f in ("avx2", "avx512f", "avx512_bf16", "amx_bf16") if f in flags]
+    return f"{model or platform.machine()} ({' '.join(isa) or 'no AVX2'})"
+
+
 def machine() -> dict[str, Any]:
     """Where the numbers came from."""
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else None
     return {
         "cpu_count": os.cpu_count(),
         "processor": platform.processor() or platform.machine(),
+        "cpu_model": cpu_model(),
         "jax": jax.__version__,
         "backend": jax.default_backend(),
         "devices": [str(d) for d in jax.devices()],

@@ -31,6 +31,10 @@ COLUMNS = [
     ("images_per_s", "target images/s"),
     ("iters", "steps timed"),
     ("compile_s", "trace+compile s"),
+    ("gflop", "GFLOP/step (XLA)"),
+    ("matmul_gflops", "matmul GFLOP/s"),
+    ("floor_s", "FLOP floor s"),
+    ("over_floor", "step / floor"),
     ("xla_temp_mb", "XLA temp MB"),
     ("peak_rss_mb", "peak RSS MB"),
     ("faults_per_step", "page faults/step"),
@@ -52,8 +56,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--one", default=None, help=argparse.SUPPRESS)  # internal: one measurement in this process
 
 
-def measure(size: str, batch: int, iters: int, encoder: str) -> dict:
-    """One measurement in this process: build, compile and time the step."""
+def build(size: str, batch: int, encoder: str):
+    """The stage-2 step as `borejax.train` jits it, on random inputs already on the devices:
+    (step, state, batch, key, teacher_vars). `step._fn.lower(state, batch, key, teacher_vars)`
+    gives the compiled executable that `step` runs."""
     import jax
     import numpy as np
 
@@ -83,9 +89,17 @@ def measure(size: str, batch: int, iters: int, encoder: str) -> dict:
         "K": np.tile(np.array([[0.8 * w, 0, w / 2], [0, 0.8 * w, h / 2], [0, 0, 1]], np.float32), (batch, 1, 1)),
         "pseudo_depth": rng.uniform(1, 5, (batch, h, w, 1)).astype(np.float32),
     }
-    dev_batch = step.put_batch(batch)
-    state = step.put_replicated(state)
-    teacher_vars = step.put_replicated(teacher_vars)
+    return step, step.put_replicated(state), step.put_batch(batch), key, step.put_replicated(teacher_vars)
+
+
+def measure(size: str, batch: int, iters: int, encoder: str) -> dict:
+    """One measurement in this process: build, compile and time the step."""
+    import jax
+    import numpy as np
+
+    from benchlib import common
+
+    step, state, dev_batch, key, teacher_vars = build(size, batch, encoder)
     t0 = time.perf_counter()
     compiled = step._fn.lower(state, dev_batch, key, teacher_vars).compile()
     compile_s = time.perf_counter() - t0
@@ -101,9 +115,17 @@ def measure(size: str, batch: int, iters: int, encoder: str) -> dict:
             # XLA:CPU allocates the temporaries on every call; glibc maps them afresh (borejax/hostmem.py)
             faults.append(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - f0)
     med = float(np.median(times))
-    return {"size": size, "batch": batch["tgt_img"].shape[0], "median_s": round(med, 3),
-            "min_s": round(min(times), 3), "images_per_s": round(batch["tgt_img"].shape[0] / med, 2),
-            "iters": iters, "compile_s": round(compile_s, 1), "xla_temp_mb": round(temp_mb, 1),
+    # The step's FLOPs at the speed of a large float32 matmul, timed in this process right after
+    # the steps: a floor no step on this CPU can beat, and a ratio that carries across hosts.
+    flops = common.flops_of(compiled)
+    peak = common.matmul_peak_gflops(2048, iters=5)
+    floor = flops / 1e9 / peak if flops else float("nan")
+    return {"size": size, "batch": batch, "median_s": round(med, 3),
+            "min_s": round(min(times), 3), "images_per_s": round(batch / med, 2),
+            "iters": iters, "compile_s": round(compile_s, 1),
+            "gflop": round(flops / 1e9, 1) if flops else None, "matmul_gflops": round(peak, 1),
+            "floor_s": round(floor, 2), "over_floor": round(med / floor, 2),
+            "xla_temp_mb": round(temp_mb, 1),
             "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
             "faults_per_step": int(np.median(faults)),
             "malloc": hostmem.allocator(),
@@ -140,6 +162,9 @@ def run(args) -> dict:
             row = json.loads(line[-1][len("RESULT "):])
             rows.append(row)
     notes = ["Each row is a fresh process: compile time is a cold compile (no persistent cache).",
+             "GFLOP/step is XLA's cost analysis of the compiled step; matmul GFLOP/s is a jitted 2048^3 "
+             "float32 matmul timed in the same process; FLOP floor = GFLOP / that rate.",
              "PyTorch reference measured on this machine kind (issue 6): about 10.5 s/step at 256x320 and "
-             "3.1 s/step at 128x160, batch 4; target for borejax: <= 5.2 s and <= 1.5 s."]
+             "3.1 s/step at 128x160, batch 4; target for borejax: <= 5.2 s and <= 1.5 s. The kind has been "
+             "an AVX-512 Xeon and an AVX2 EPYC about 2x apart (machine.cpu_model): compare step / floor."]
     return {"rows": rows, "columns": COLUMNS, "notes": notes}
