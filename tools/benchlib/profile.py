@@ -44,7 +44,7 @@ _NETS = ("DepthNet", "PoseNet", "SegNet")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--size", default="128x160", help="input HxW (default: 128x160)")
+    parser.add_argument("--size", default="128x160", help="input HxW (default: 128x160; --quick: 64x96)")
     parser.add_argument("--batch", type=int, default=4, help="batch size (default: 4; 3 frames per sample)")
     parser.add_argument("--steps", type=int, default=1,
                         help="steps traced after 2 untraced ones (default: 1; the profiler drops events past "
@@ -189,7 +189,8 @@ def run(args) -> dict:
 
     from benchlib import train as train_bench
 
-    step, state, dev_batch, key, teacher_vars = train_bench.build(args.size, args.batch, args.encoder)
+    size = "64x96" if args.quick else args.size
+    step, state, dev_batch, key, teacher_vars = train_bench.build(size, args.batch, args.encoder)
     compiled = step._fn.lower(state, dev_batch, key, teacher_vars).compile()
     ops = hlo_ops(compiled.as_text())
     for i in range(2):  # the first calls pay for first-touch page faults
@@ -218,7 +219,7 @@ def run(args) -> dict:
     n_workers = sum(1 for v in names.values() if "Eigen" in str(v))
     coverage = span * 1e-6 / (n_workers * wall * args.steps)  # span in microseconds
     notes = [
-        f"{args.size}, batch {args.batch}: {wall:.2f} s per traced step (wall). XLA's {n_workers} worker threads: "
+        f"{size}, batch {args.batch}: {wall:.2f} s per traced step (wall). XLA's {n_workers} worker threads: "
         f"{total / args.steps / 1e6:.2f} s of op and task time per step, {100 * total / span:.1f}% of the span of "
         f"their events; {100 * unattributed / total:.2f}% of it in task regions with no op in flight.",
         f"The worker threads' events span {100 * coverage:.0f}% of the traced wall time"
