@@ -36,9 +36,12 @@ def test_task_regions_are_charged_to_the_ops_in_flight():
         *_region(W2, 30, 34),  # midpoint 32: both in flight -> 2 each
         *_region(W2, 50, 60),  # midpoint 55: convolution.2 -> 10
         *_region(W1, 70, 80), _x(W1, "fusion.3", 72, 3),  # a nested op keeps its 3; 7 left, nothing in flight
+        *_region(W1, 84, 90), _x(W1, "dot.5", 84, 4), _x(W1, "end: dot.5", 89),  # 4 its own, 2 of the task
     ]
     per_op, unattributed, span = profile.thread_time(events, NAMES)
-    assert dict(per_op) == pytest.approx({"fusion.1": 10, "dot.1": 28, "convolution.2": 12, "fusion.3": 3})
+    # the split ops also keep their launch events (1 each): the calling thread's part of the work
+    assert dict(per_op) == pytest.approx({"fusion.1": 10, "dot.1": 29, "convolution.2": 13, "fusion.3": 3,
+                                          "dot.5": 6})
     assert unattributed == pytest.approx(7)
     assert span == pytest.approx(90 + (61 - 12))
 
@@ -67,7 +70,7 @@ def test_hlo_flops_of_a_dot_and_a_convolution():
     ("jit(step)/jvp(PoseNet)/encoder/encoder/layer1_0/conv1/conv_general_dilated", "PoseNet forward encoder/layer1_0"),
     ("jit(step)/SegNet.encode/encoder/mhca_stages_1/x/dot_general", "SegNet forward encoder/mhca_stages_1"),
     ("jit(step)/mul", "losses+Adam forward"),
-    ("", "losses+Adam forward"),
+    ("", "no op_name (copies and fusions XLA made)"),
 ])
 def test_op_names_group_by_network_part(op_name, group):
     assert profile.group_of(op_name) == group

@@ -5,13 +5,15 @@ per part of the networks, with the FLOP rate of every matmul and convolution.
   python tools/bench.py profile --size 256x320 --top 40 --json prof.json
 
 How the time is counted. `jax.profiler.trace` records an event for each HLO op on XLA's worker
-threads, but an op that XLA:CPU splits into thread-pool tasks (dots, convolutions, large
-fusions) only gets a short launch event and an `end: NAME` event; its work shows up as
-anonymous task regions (ThreadpoolListener Start/StopRegion) on both threads. Summing the op
-events alone therefore misses most of the step (about two thirds at 256x320). Here each task
-region is charged to the asynchronous ops in flight at its midpoint (split evenly when several
-are), and every other op keeps its own event time. The shares are of the worker threads' total
-time, which on this 2-core machine kind is close to twice the wall time.
+threads. An op that XLA:CPU splits into thread-pool tasks (dots, convolutions, large fusions)
+gets an event only for the part its calling thread runs, and an `end: NAME` event when its last
+task is done; the rest of its work shows up as anonymous task regions (ThreadpoolListener
+Start/StopRegion) on both threads. Summing the op events alone therefore misses most of the
+step (about two thirds at 256x320). Here every op keeps its own events' time, and the rest of
+each task region is charged to the split ops in flight at the region's midpoint (evenly, when
+several are: ops that overlap, such as the teacher's forward beside the DepthNet's, share
+their tasks' time). The shares are of the worker threads' total time, which on this 2-core
+machine kind is close to twice the wall time.
 """
 
 from __future__ import annotations
@@ -23,6 +25,7 @@ import gzip
 import heapq
 import json
 import math
+import os
 import re
 import tempfile
 import time
@@ -108,10 +111,10 @@ def thread_time(events: list[dict], thread_names: dict) -> tuple[dict[str, float
     for tid in {(e["pid"], e["tid"]) for e in evs}:
         mine = [e for e in evs if (e["pid"], e["tid"]) == tid]
         span += max(e["ts"] + e["dur"] for e in mine) - mine[0]["ts"]
-        sync = [(e["ts"], e["ts"] + e["dur"], e["name"]) for e in mine
-                if e["dur"] > 0 and e["name"] not in async_names and not e["name"].startswith(("end: ", "Threadpool"))
-                and e["name"] != _WRAPPER]
-        for a, b, name in sync:
+        # an op's own event: all of a plain op, and the calling thread's share of an async one
+        own = [(e["ts"], e["ts"] + e["dur"], e["name"]) for e in mine
+               if e["dur"] > 0 and not e["name"].startswith(("end: ", "Threadpool")) and e["name"] != _WRAPPER]
+        for a, b, name in own:
             per_op[name] += b - a
         j, opened = 0, None
         for e in mine:
@@ -119,9 +122,9 @@ def thread_time(events: list[dict], thread_names: dict) -> tuple[dict[str, float
                 opened = e["ts"]
             elif e["name"] == _REGION_STOP and opened is not None:
                 a, b, opened = opened, e["ts"], None
-                while j < len(sync) and sync[j][1] <= a:
+                while j < len(own) and own[j][1] <= a:
                     j += 1
-                nested = sum(min(b, s[1]) - max(a, s[0]) for s in sync[j:j + 64] if s[0] < b and s[1] > a)
+                nested = sum(min(b, o[1]) - max(a, o[0]) for o in own[j:j + 64] if o[0] < b and o[1] > a)
                 if b - a - nested > 0:
                     regions.append(((a + b) / 2, b - a - nested))
     # sweep the regions' midpoints over the async ops' [start, end] intervals
@@ -146,6 +149,8 @@ def thread_time(events: list[dict], thread_names: dict) -> tuple[dict[str, float
 def group_of(op_name: str, part_depth: int = 1) -> str:
     """'DepthNet backward decoder/upconvs3_3' from an op_name such as
     'jit(step)/transpose(jvp(DepthNet))/DepthNet.decode/decoder/upconvs3_3/conv/conv/...'."""
+    if not op_name:
+        return "no op_name (copies and fusions XLA made)"
     net = next((n for n in _NETS if n in op_name), None)
     direction = "backward" if "transpose(" in op_name else "forward"
     if net is None:
@@ -192,7 +197,8 @@ def run(args) -> dict:
     size = "64x96" if args.quick else args.size
     step, state, dev_batch, key, teacher_vars = train_bench.build(size, args.batch, args.encoder)
     compiled = step._fn.lower(state, dev_batch, key, teacher_vars).compile()
-    ops = hlo_ops(compiled.as_text())
+    hlo_text = compiled.as_text()
+    ops = hlo_ops(hlo_text)
     for i in range(2):  # the first calls pay for first-touch page faults
         state, m = step(state, dev_batch, jax.random.fold_in(key, i), teacher_vars)
         jax.block_until_ready(m)
@@ -203,6 +209,8 @@ def run(args) -> dict:
             state, m = step(state, dev_batch, jax.random.fold_in(key, 10 + i), teacher_vars)
             jax.block_until_ready(m)
         wall = (time.perf_counter() - t0) / args.steps
+    with open(os.path.join(trace_dir, "step.hlo.txt"), "w") as f:  # the op names the trace refers to
+        f.write(hlo_text)
     files = sorted(glob.glob(f"{trace_dir}/**/perfetto_trace.json.gz", recursive=True))
     if not files:
         raise RuntimeError(f"no perfetto_trace.json.gz under {trace_dir}")
@@ -228,6 +236,12 @@ def run(args) -> dict:
         f"Dots and convolutions: {100 * dc_us / total:.1f}% of the thread time, {dc_flops / 1e9:.1f} GFLOP per "
         f"step, {dc_flops / (dc_us / args.steps * 1e-6) / 1e9:.1f} GFLOP/s per thread on average.",
         "By op kind: " + "; ".join(f"{k['op kind']} {k['%']}%" for k in kinds[:10]) + ".",
-        f"Trace: {files[-1]}",
+        f"Trace: {files[-1]}; the compiled HLO beside it: {os.path.join(trace_dir, 'step.hlo.txt')}.",
     ]
-    return {"rows": rows, "columns": COLUMNS, "notes": notes, "op_kinds": kinds, "wall_s_per_step": wall}
+    top_ops = [{"op": n, "thread_ms": round(us / args.steps / 1e3, 2), "kind": ops.get(n, {}).get("kind"),
+                "op_name": ops.get(n, {}).get("op_name"),
+                "gflops_per_core": round(ops[n]["flops"] / (us / args.steps * 1e-6) / 1e9, 1)
+                if ops.get(n, {}).get("flops") else None}
+               for n, us in sorted(per_op.items(), key=lambda kv: -kv[1])[:100]]
+    return {"rows": rows, "columns": COLUMNS, "notes": notes, "op_kinds": kinds, "top_ops": top_ops,
+            "wall_s_per_step": wall}
