@@ -402,35 +402,3 @@ def test_materialized_is_exact():
     t = rng.normal(size=(2, 5, 7, 24)) * 10.0 ** rng.integers(-30, 30, size=(2, 5, 7, 24))
     t = jnp.asarray(t.astype(np.float32))
     np.testing.assert_array_equal(jax.jit(layers._materialized)(t), t)
-
-
-@pytest.mark.parametrize("shape, k, stride, pad, matmul", [
-    ((3, 2, 3, 16), 3, 1, 1, True),  # PoseNet layer4 at 64x96
-    ((2, 5, 7, 8), 3, 2, 1, True),  # stride 2: a 3x4 output map
-    ((2, 4, 4, 6), 7, 2, 3, True),
-    ((2, 8, 8, 4), 3, 1, 1, False),  # 64 output pixels: XLA's conv
-])
-def test_small_map_conv_matches_lax(shape, k, stride, pad, matmul):
-    """The matmul path for tiny maps gives XLA's conv values and gradients, and only runs where meant."""
-    rng = np.random.default_rng(4)
-    x = jnp.asarray(rng.normal(size=shape), jnp.float32)
-    w = jnp.asarray(rng.normal(size=(k, k, shape[3], 5)), jnp.float32)
-    dn = jax.lax.conv_dimension_numbers(shape, w.shape, ("NHWC", "HWIO", "NHWC"))
-    padding = ((pad, pad), (pad, pad))
-
-    def ref(x, w):
-        return jax.lax.conv_general_dilated(x, w, (stride, stride), padding, dimension_numbers=dn)
-
-    def ours(x, w):
-        with layers.depthwise_impl("shifted"):
-            return layers.small_map_conv(x, w, (stride, stride), padding, dimension_numbers=dn)
-
-    hlo = jax.jit(ours).lower(x, w).as_text()
-    assert ("convolution" not in hlo) == matmul
-    np.testing.assert_allclose(ours(x, w), ref(x, w), rtol=1e-5, atol=1e-5)
-    loss = lambda f: lambda x, w: jnp.sum(jnp.sin(f(x, w)))  # noqa: E731
-    for g_ours, g_ref in zip(jax.grad(loss(ours), (0, 1))(x, w), jax.grad(loss(ref), (0, 1))(x, w)):
-        np.testing.assert_allclose(g_ours, g_ref, rtol=1e-4, atol=1e-5)
-    with layers.depthwise_impl("conv"):  # the export path keeps one Conv op
-        assert "convolution" in jax.jit(lambda x, w: layers.small_map_conv(
-            x, w, (stride, stride), padding, dimension_numbers=dn)).lower(x, w).as_text()

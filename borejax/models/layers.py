@@ -388,37 +388,6 @@ class PointwiseConv(nn.Module):
         return y if bias is None else y + bias
 
 
-# Output maps up to this many pixels take the matmul path of `small_map_conv` (4x6: measured
-# faster forward and backward, BENCHMARKS.md, eleventh session).
-_IM2COL_MAX_PIXELS = 24
-
-
-def small_map_conv(lhs, rhs, window_strides, padding, lhs_dilation=None, rhs_dilation=None,
-                   dimension_numbers=None, feature_group_count=1, precision=None):
-    """`lax.conv_general_dilated` as flax's `nn.Conv` calls it (NHWC, HWIO). On the shifted
-    path (`use_shifted`), a k x k conv whose output map has at most `_IM2COL_MAX_PIXELS` pixels
-    is one matmul over its k² shifted slices instead: XLA:CPU's convolution ran 30-50x slower on
-    PoseNet's 2x3 layer4 maps (BENCHMARKS.md, eleventh session). Same values to float32 rounding."""
-    kh, kw, cin, cout = rhs.shape
-    simple = (lhs.ndim == 4 and feature_group_count == 1 and not isinstance(padding, str)
-              and all(d == 1 for d in tuple(lhs_dilation or ()) + tuple(rhs_dilation or ()))
-              and window_strides[0] == window_strides[1] and kh * kw > 1)
-    if simple:
-        (pt, pb), (pl, pr) = padding
-        s = window_strides[0]
-        h_out = (lhs.shape[1] + pt + pb - kh) // s + 1
-        w_out = (lhs.shape[2] + pl + pr - kw) // s + 1
-    if not simple or not use_shifted() or h_out * w_out > _IM2COL_MAX_PIXELS:
-        return jax.lax.conv_general_dilated(lhs, rhs, window_strides, padding, lhs_dilation=lhs_dilation,
-                                            rhs_dilation=rhs_dilation, dimension_numbers=dimension_numbers,
-                                            feature_group_count=feature_group_count, precision=precision)
-    xp = jnp.pad(lhs, ((0, 0), (pt, pb), (pl, pr), (0, 0)))
-    # taps in HWIO order (row, then column, then input channel), as the kernel reshapes
-    patches = jnp.concatenate([_taps(xp, i, j, s, h_out, w_out) for i in range(kh) for j in range(kw)], axis=-1)
-    y = jnp.matmul(patches.reshape(-1, kh * kw * cin), rhs.reshape(kh * kw * cin, cout), precision=precision)
-    return y.reshape(lhs.shape[0], h_out, w_out, cout)
-
-
 def conv(features: int, kernel_size: int = 1, *, stride: int = 1, padding: int | None = None,
          groups: int = 1, use_bias: bool = True, name: str | None = None) -> nn.Conv:
     """A flax Conv named like the PyTorch layer it mirrors (padding defaults to k // 2).
@@ -436,7 +405,6 @@ def conv(features: int, kernel_size: int = 1, *, stride: int = 1, padding: int |
         padding=((p, p), (p, p)),
         feature_group_count=groups,
         use_bias=use_bias,
-        conv_general_dilated=small_map_conv,
         name=name,
     )
 
