@@ -200,13 +200,13 @@ def run(args) -> dict:
     hlo_text = compiled.as_text()
     ops = hlo_ops(hlo_text)
     for i in range(2):  # the first calls pay for first-touch page faults
-        state, m = step(state, dev_batch, jax.random.fold_in(key, i), teacher_vars)
+        state, m = compiled(state, dev_batch, jax.random.fold_in(key, i), teacher_vars)
         jax.block_until_ready(m)
     trace_dir = args.trace_dir or tempfile.mkdtemp(prefix="borejax-profile-")
     with jax.profiler.trace(trace_dir, create_perfetto_trace=True):
         t0 = time.perf_counter()  # inside: writing the trace out on exit is not the step's time
         for i in range(args.steps):
-            state, m = step(state, dev_batch, jax.random.fold_in(key, 10 + i), teacher_vars)
+            state, m = compiled(state, dev_batch, jax.random.fold_in(key, 10 + i), teacher_vars)
             jax.block_until_ready(m)
         wall = (time.perf_counter() - t0) / args.steps
     with open(os.path.join(trace_dir, "step.hlo.txt"), "w") as f:  # the op names the trace refers to

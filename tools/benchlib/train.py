@@ -108,7 +108,7 @@ def measure(size: str, batch: int, iters: int, encoder: str) -> dict:
     times, faults = [], []
     for i in range(iters + 1):
         t0, f0 = time.perf_counter(), resource.getrusage(resource.RUSAGE_SELF).ru_minflt
-        state, m = step(state, dev_batch, jax.random.fold_in(key, i), teacher_vars)
+        state, m = compiled(state, dev_batch, jax.random.fold_in(key, i), teacher_vars)
         jax.block_until_ready(m)
         if i:  # the first call pays for the executable's first run
             times.append(time.perf_counter() - t0)
