@@ -402,3 +402,74 @@ def test_materialized_is_exact():
     t = rng.normal(size=(2, 5, 7, 24)) * 10.0 ** rng.integers(-30, 30, size=(2, 5, 7, 24))
     t = jnp.asarray(t.astype(np.float32))
     np.testing.assert_array_equal(jax.jit(layers._materialized)(t), t)
+
+
+def _conv_inputs(f, *args) -> list:
+    """(input H, W) and padding of each convolution in f's forward pass, nested jaxprs included."""
+    def walk(jaxpr):
+        for e in jaxpr.eqns:
+            if e.primitive.name == "conv_general_dilated":
+                yield tuple(e.invars[0].aval.shape[1:3]), e.params["padding"]
+            for v in e.params.values():
+                inner = getattr(v, "jaxpr", v)
+                if hasattr(inner, "eqns"):
+                    yield from walk(inner)
+    return list(walk(jax.make_jaxpr(f)(*args).jaxpr))
+
+
+@pytest.mark.parametrize("shape, k, stride, pad, widened", [
+    ((3, 2, 3, 16), 3, 1, 1, (3, 3)),  # PoseNet layer4 at 64x96: 2x3 -> 3x3
+    ((2, 4, 6, 8), 3, 2, 1, (6, 6)),  # stride 2 onto a 2x3 map
+    ((2, 4, 6, 8), 1, 2, 0, (6, 6)),  # its 1x1 downsample
+    ((2, 1, 4, 8), 3, 1, 1, (3, 4)),  # one row
+    ((2, 4, 4, 6), 7, 2, 3, (6, 6)),  # 7x7 onto 2x2
+    ((2, 3, 3, 8), 3, 1, 1, None),  # 9 pixels: XLA's conv is fast there
+    ((2, 1, 1, 8), 3, 1, 1, None),  # and on one pixel
+])
+def test_small_map_conv_matches_lax(shape, k, stride, pad, widened):
+    """Convs on tiny maps run on a zero-extended map, then crop: XLA's conv values and
+    gradients, only where meant, and not on the export path."""
+    rng = np.random.default_rng(4)
+    x = jnp.asarray(rng.normal(size=shape), jnp.float32)
+    # unit-variance outputs, so that sin() below does not amplify rounding
+    w = jnp.asarray(rng.normal(size=(k, k, shape[3], 5)) / np.sqrt(k * k * shape[3]), jnp.float32)
+    dn = jax.lax.conv_dimension_numbers(shape, w.shape, ("NHWC", "HWIO", "NHWC"))
+    padding = ((pad, pad), (pad, pad))
+
+    def ref(x, w):
+        return jax.lax.conv_general_dilated(x, w, (stride, stride), padding, dimension_numbers=dn)
+
+    def ours(x, w):
+        with layers.depthwise_impl("shifted"):
+            return layers.small_map_conv(x, w, (stride, stride), padding, dimension_numbers=dn)
+
+    assert _conv_inputs(ours, x, w) == [(widened or shape[1:3], padding)]
+    assert ours(x, w).shape == ref(x, w).shape
+    np.testing.assert_allclose(ours(x, w), ref(x, w), rtol=1e-6, atol=1e-6)
+    loss = lambda f: lambda x, w: jnp.sum(jnp.sin(f(x, w)))  # noqa: E731
+    for g_ours, g_ref in zip(jax.grad(loss(ours), (0, 1))(x, w), jax.grad(loss(ref), (0, 1))(x, w)):
+        np.testing.assert_allclose(g_ours, g_ref, rtol=1e-5, atol=1e-5)
+    with layers.depthwise_impl("conv"):  # the export path keeps the plain Conv
+        assert _conv_inputs(lambda x, w: layers.small_map_conv(
+            x, w, (stride, stride), padding, dimension_numbers=dn), x, w) == [(shape[1:3], padding)]
+
+
+def test_small_map_conv_is_batch_invariant():
+    """Each sample's output and input gradient are bitwise the same whether the batch is run
+    whole or in halves: what lets a sharded step match the 1-device step (tests/test_train.py)."""
+    rng = np.random.default_rng(5)
+    x = jnp.asarray(rng.normal(size=(8, 2, 3, 64)), jnp.float32)
+    w = jnp.asarray(rng.normal(size=(3, 3, 64, 64)) * 0.05, jnp.float32)
+    dy = jnp.asarray(rng.normal(size=(8, 2, 3, 64)), jnp.float32)
+
+    @jax.jit
+    def f(x, dy):
+        with layers.depthwise_impl("shifted"):
+            y, vjp = jax.vjp(lambda x: layers.small_map_conv(
+                x, w, (1, 1), ((1, 1), (1, 1)), dimension_numbers=("NHWC", "HWIO", "NHWC")), x)
+        return y, vjp(dy)[0]
+
+    whole = f(x, dy)
+    halves = [f(x[i:i + 4], dy[i:i + 4]) for i in (0, 4)]
+    for j in range(2):
+        np.testing.assert_array_equal(np.concatenate([h[j] for h in halves]), whole[j])

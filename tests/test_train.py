@@ -181,9 +181,14 @@ WORKER = textwrap.dedent(
         out["one"] = run_one_step(case, jax.devices()[:1])
         out["all"] = run_one_step(case, jax.devices())
         out["n"] = jax.device_count()
+        jax.config.update("jax_enable_x64", True)
+        out["one64"] = run_one_step(case, jax.devices()[:1], float64=True)
     else:
-        out["all"] = run_one_step(case, jax.devices(), shard=(jax.process_index(), jax.process_count()))
+        shard = (jax.process_index(), jax.process_count())
+        out["all"] = run_one_step(case, jax.devices(), shard=shard)
         out["n"] = jax.device_count()
+        jax.config.update("jax_enable_x64", True)
+        out["all64"] = run_one_step(case, jax.devices(), shard=shard, float64=True)
     print("RESULT " + json.dumps(out))
     """
 )
@@ -240,7 +245,11 @@ def test_two_processes_with_jax_distributed_agree(shared, worker_script, four_de
         assert p.returncode == 0, stderr[-3000:]
         outs.append(_result(stdout))
     assert outs[0]["n"] == outs[1]["n"] == 2
-    np.testing.assert_array_equal(np.asarray(outs[0]["all"]), np.asarray(outs[1]["all"]))
-    # And the two-process global batch gives the single-device step's result.
-    np.testing.assert_allclose(np.asarray(outs[0]["all"]), np.asarray(four_devices["one"]),
-                               rtol=1e-5, atol=1e-6)
+    for key in ("all", "all64"):
+        np.testing.assert_array_equal(np.asarray(outs[0][key]), np.asarray(outs[1][key]))
+    # And the two-process global batch gives the single-device step's result. Compared in
+    # float64, where rounding cannot flip a ReLU or a bilinear cell (run_one_step's docstring):
+    # the float32 gradient norm of this case can move 2.5e-5 between equal computations.
+    np.testing.assert_allclose(np.asarray(outs[0]["all64"]), np.asarray(four_devices["one64"]),
+                               rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(np.asarray(outs[0]["all"]), np.asarray(four_devices["one"]), rtol=1e-3)

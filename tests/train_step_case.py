@@ -22,17 +22,26 @@ def build_case(seed: int = 0) -> dict:
             "K": K, "pseudo_depth": pseudo}
 
 
-def run_one_step(case: dict, devices, shard: tuple[int, int] = (0, 1)) -> list[float]:
+def run_one_step(case: dict, devices, shard: tuple[int, int] = (0, 1), float64: bool = False) -> list[float]:
     """One stage-1 step on a ("data",) mesh of `devices`; returns values sensitive to the whole
     global batch: loss terms, gradient norm and sums of the updated BatchNorm statistics.
 
     `shard` = (process index, process count): each process feeds its slice of the batch.
+    `float64` runs the same step on float64 variables and batch (the caller enables
+    jax_enable_x64 first). There, rounding is too small to move a value across a ReLU's or a
+    bilinear sample's kink, so a sharded step and the 1-device step agree to about 1e-15. In
+    float32 they can differ by more than 1e-5 in the gradient norm of this case: on 2026-12-17,
+    after a change that only rounded PoseNet's small convs differently, the 1-device float32
+    step's gradient norm was 2.5e-5 from the float64 value, the two-process one 3.6e-7.
     """
     import jax
 
     from borejax import losses, steps, train
 
     depth_net, pose_net, params, stats = train.init_depth_pose(_Cfg, 0, HEIGHT, WIDTH)
+    if float64:
+        params, stats = (jax.tree_util.tree_map(lambda x: np.asarray(x, np.float64), t) for t in (params, stats))
+        case = {k: v.astype(np.float64) for k, v in case.items()}
     state = steps.TrainState.create(params, stats, train.make_optimizer(1e-4, _Cfg))
     step = train.ShardedStep(steps.make_depth_step(depth_net, pose_net, losses.LossWeights()), train.make_mesh(devices))
     index, count = shard

@@ -388,6 +388,67 @@ class PointwiseConv(nn.Module):
         return y if bias is None else y + bias
 
 
+# XLA:CPU's convolution is 30-80x slower when its input or output map has 2 to 8 pixels than on
+# a 3x3 map (forward and input gradient, any batch size, 512 channels; BENCHMARKS.md, twelfth
+# session). `small_map_conv` steps around it.
+_SLOW_MAP_PIXELS = (2, 8)
+_MIN_FAST_SIDE = 3
+
+
+def small_map_conv(lhs, rhs, window_strides, padding, lhs_dilation=None, rhs_dilation=None,
+                   dimension_numbers=None, feature_group_count=1, precision=None):
+    """`lax.conv_general_dilated` as flax's `nn.Conv` calls it (NHWC, HWIO).
+
+    On the shifted path (`use_shifted`), a conv on such a small map (PoseNet's layer4 and pose
+    decoder at the smoke config's 64x96) runs on the input with zero rows and columns appended
+    at the bottom and right, enough for an output of at least 3x3, and the extra outputs are
+    cropped off. The appended zeros only reach the cropped outputs, so the kept values are the
+    conv's own. Optimization barriers keep XLA from folding the pad and the crop back into a conv
+    on the small map.
+
+    The forward pass and the input gradient run one sample at a time (`lax.map`): on a widened
+    map XLA's conv is a matmul whose row sums change with the number of rows when there are few
+    of them, so a whole-batch conv would give a sample different bits when the batch is split
+    over devices or processes, and the sharded step would drift from the 1-device step
+    (tests/test_train.py). Only the kernel gradient, a sum over the batch anyway, runs on the
+    whole batch.
+    """
+    call = functools.partial(jax.lax.conv_general_dilated, lhs_dilation=lhs_dilation, rhs_dilation=rhs_dilation,
+                             dimension_numbers=dimension_numbers, feature_group_count=feature_group_count,
+                             precision=precision)
+    if (not use_shifted() or lhs.ndim != 4 or isinstance(padding, str)
+            or any(d != 1 for d in tuple(lhs_dilation or ()) + tuple(rhs_dilation or ()))
+            or jax.lax.conv_dimension_numbers(lhs.shape, rhs.shape, dimension_numbers)
+            != jax.lax.conv_dimension_numbers(lhs.shape, rhs.shape, ("NHWC", "HWIO", "NHWC"))):
+        return call(lhs, rhs, window_strides, padding)
+    kh, kw = rhs.shape[:2]
+    (pt, pb), (pl, pr) = padding
+    sh, sw = window_strides
+    h, w = lhs.shape[1:3]
+    h_out, w_out = (h + pt + pb - kh) // sh + 1, (w + pl + pr - kw) // sw + 1
+    lo, hi = _SLOW_MAP_PIXELS
+    if not (lo <= h * w <= hi or lo <= h_out * w_out <= hi):
+        return call(lhs, rhs, window_strides, padding)
+    eh, ew = max(0, _MIN_FAST_SIDE - h_out), max(0, _MIN_FAST_SIDE - w_out)
+
+    def widened(x, k):
+        xp = jax.lax.optimization_barrier(jnp.pad(x, ((0, 0), (0, eh * sh), (0, ew * sw), (0, 0))))
+        return jax.lax.optimization_barrier(call(xp, k, window_strides, padding))[:, :h_out, :w_out, :]
+
+    def per_sample(x, k):
+        return jax.lax.map(lambda xi: widened(xi[None], k)[0], x)
+
+    def bwd(res, dy):
+        x, k = res
+        dx = jax.lax.map(lambda a: jax.vjp(lambda xi: widened(xi[None], k), a[0])[1](a[1][None])[0], (x, dy))
+        dk = jax.vjp(lambda k_: widened(x, k_), k)[1](dy)[0]
+        return dx, dk
+
+    f = jax.custom_vjp(per_sample)
+    f.defvjp(lambda x, k: (per_sample(x, k), (x, k)), bwd)
+    return f(lhs, rhs)
+
+
 def conv(features: int, kernel_size: int = 1, *, stride: int = 1, padding: int | None = None,
          groups: int = 1, use_bias: bool = True, name: str | None = None) -> nn.Conv:
     """A flax Conv named like the PyTorch layer it mirrors (padding defaults to k // 2).
@@ -405,6 +466,7 @@ def conv(features: int, kernel_size: int = 1, *, stride: int = 1, padding: int |
         padding=((p, p), (p, p)),
         feature_group_count=groups,
         use_bias=use_bias,
+        conv_general_dilated=small_map_conv,
         name=name,
     )
 
