@@ -183,7 +183,18 @@ def _load_matching(path: str, fresh: PyTree, what: str) -> PyTree:
 
 
 def make_optimizer(lr: float, config) -> optax.GradientTransformation:
-    return optax.adam(lr, b1=config.optim.b1, b2=config.optim.b2)
+    """Adam whose learning rate is a value in the optimizer state, not a constant of the compiled
+    step: runs that differ only in their learning rate share one persistent-cache entry."""
+    return optax.inject_hyperparams(optax.adam, static_args=("b1", "b2"))(
+        learning_rate=lr, b1=config.optim.b1, b2=config.optim.b2)
+
+
+def with_learning_rate(opt_state: PyTree, lr: float) -> PyTree:
+    """`opt_state` (from `make_optimizer`) with its learning rate set to `lr`: a resumed run uses
+    the learning rate it is given, not the one stored in its checkpoint."""
+    hyper = dict(opt_state.hyperparams)
+    hyper["learning_rate"] = jnp.asarray(lr, jnp.asarray(hyper["learning_rate"]).dtype)
+    return opt_state._replace(hyperparams=hyper)
 
 
 # --------------------------------------------------------------------------------------------
@@ -362,6 +373,7 @@ def run_stage(stage: str, config, workdir: pathlib.Path, root: pathlib.Path, mes
             state=ocp.args.StandardRestore(_abstract(state)), meta=ocp.args.JsonRestore()))
         state = state.replace(**{k: getattr(restored.state, k) for k in
                                  ("step", "params", "batch_stats", "opt_state")})
+        state = state.replace(opt_state=with_learning_rate(state.opt_state, scfg.lr))
         meta = dict(restored.meta)
         print(f"[{stage}] resumed from step {start} of {total_steps} ({stage_dir / 'checkpoints'})", flush=True)
     state = sharded.put_replicated(state)

@@ -15,6 +15,8 @@ import time
 import numpy as np
 import pytest
 
+from tests.train_step_case import build_case
+
 REPO = pathlib.Path(__file__).resolve().parents[1]
 SMOKE = str(REPO / "configs" / "smoke.py")
 # Module-scoped fixtures are built once per xdist worker: the tests sharing the smoke run (or the
@@ -151,11 +153,45 @@ def test_kill9_then_resume_matches_uninterrupted(smoke_run, shared, tmp_path):
         np.testing.assert_allclose(b, a, rtol=0, atol=1e-6)
 
 
+def test_learning_rate_is_state_not_a_compiled_constant(tmp_path):
+    """Runs that differ only in their learning rate lower to the same program (one persistent-cache
+    entry), the rate still takes effect, and a restored state takes the rate it is given."""
+    import jax
+    import jax.numpy as jnp
+    import orbax.checkpoint as ocp
+
+    from borejax import steps, train
+
+    class Cfg:
+        class optim:
+            b1, b2 = 0.9, 0.999
+
+    params = {"w": jnp.arange(6.0).reshape(2, 3), "b": jnp.ones(3)}
+    grads = jax.tree_util.tree_map(lambda x: 0.5 * x + 1.0, params)
+    fresh = {lr: steps.TrainState.create(params, {}, train.make_optimizer(lr, Cfg)) for lr in (1e-4, 1e30)}
+    update = jax.jit(lambda s, g: s.apply_gradients(g, {}))
+    texts = {lr: update.lower(s, grads).as_text() for lr, s in fresh.items()}
+    assert texts[1e-4] == texts[1e30]
+    small, huge = (update(fresh[lr], grads).params["w"] for lr in (1e-4, 1e30))
+    assert float(jnp.max(jnp.abs(small - params["w"]))) < 1e-3 < float(jnp.min(jnp.abs(huge - params["w"])))
+
+    mngr = ocp.CheckpointManager(tmp_path / "ckpt", options=ocp.CheckpointManagerOptions(create=True))
+    mngr.save(0, args=ocp.args.StandardSave(fresh[1e30]))
+    mngr.wait_until_finished()
+    abstract = jax.tree_util.tree_map(ocp.utils.to_shape_dtype_struct, fresh[1e-4])
+    restored = mngr.restore(0, args=ocp.args.StandardRestore(abstract))
+    assert restored.opt_state.hyperparams["learning_rate"] == np.float32(1e30)
+    resumed = fresh[1e-4].replace(opt_state=train.with_learning_rate(restored.opt_state, 1e-4))
+    np.testing.assert_array_equal(update(resumed, grads).params["w"], small)
+
+
+@SMOKE_GROUP
 def test_non_finite_loss_stops_and_keeps_last_checkpoint(shared, tmp_path, capsys):
     from borejax import train
 
     workdir = tmp_path / "nan"
-    # A huge learning rate blows the weights up within a couple of Adam steps.
+    # A huge learning rate blows the weights up within a couple of Adam steps. The learning rate
+    # is optimizer state, so this reuses the smoke run's stage-1 compile from the shared cache.
     rc = train.main(["--config", SMOKE, "--workdir", str(workdir), "--config.stage=stage1",
                      "--config.stage1.lr=1e30", "--config.stage1.epochs=4"])
     err = capsys.readouterr().err
@@ -171,7 +207,7 @@ WORKER = textwrap.dedent(
     import jax
     sys.path.insert(0, {repo!r})
     from borejax import train
-    from tests.train_step_case import build_case, run_one_step
+    from tests.train_step_case import build_case, run_one_step, run_reduction_step
     mode = sys.argv[1]
     if mode == "dist":
         train.maybe_initialize_distributed()
@@ -184,8 +220,9 @@ WORKER = textwrap.dedent(
         jax.config.update("jax_enable_x64", True)
         out["one64"] = run_one_step(case, jax.devices()[:1], float64=True)
     else:
+        # The train step runs in float64 only (see the test); float32 gets the cheap reduction step.
         shard = (jax.process_index(), jax.process_count())
-        out["all"] = run_one_step(case, jax.devices(), shard=shard)
+        out["reduce"] = run_reduction_step(case, jax.devices(), shard=shard)
         out["n"] = jax.device_count()
         jax.config.update("jax_enable_x64", True)
         out["all64"] = run_one_step(case, jax.devices(), shard=shard, float64=True)
@@ -245,11 +282,19 @@ def test_two_processes_with_jax_distributed_agree(shared, worker_script, four_de
         assert p.returncode == 0, stderr[-3000:]
         outs.append(_result(stdout))
     assert outs[0]["n"] == outs[1]["n"] == 2
-    for key in ("all", "all64"):
+    for key in ("reduce", "all64"):
         np.testing.assert_array_equal(np.asarray(outs[0][key]), np.asarray(outs[1][key]))
-    # And the two-process global batch gives the single-device step's result. Compared in
-    # float64, where rounding cannot flip a ReLU or a bilinear cell (run_one_step's docstring):
-    # the float32 gradient norm of this case can move 2.5e-5 between equal computations.
+    # The two-process global batch gives the single-device step's result. The train step is
+    # compared in float64 only, where rounding cannot flip a ReLU or a bilinear cell
+    # (run_one_step's docstring): in float32 the gradient norm of this case can move 2.5e-5
+    # between equal computations, so a float32 comparison could only be coarse, and its two
+    # compiles per process cost about 80 s of the suite. Float32 sharding of the train step is
+    # the 4-device test's; float32 across processes is checked on the reduction step.
     np.testing.assert_allclose(np.asarray(outs[0]["all64"]), np.asarray(four_devices["one64"]),
                                rtol=1e-9, atol=1e-12)
-    np.testing.assert_allclose(np.asarray(outs[0]["all"]), np.asarray(four_devices["one"]), rtol=1e-3)
+    case = build_case()
+    keys = sorted(case)
+    means = [np.mean(case[k], dtype=np.float64) for k in keys]
+    squares = [np.mean(np.square(case[k].astype(np.float64))) for k in keys]
+    expected = means + squares + [0.5 + sum(means)] * 3
+    np.testing.assert_allclose(np.asarray(outs[0]["reduce"]), expected, rtol=2e-6)

@@ -54,6 +54,34 @@ def run_one_step(case: dict, devices, shard: tuple[int, int] = (0, 1), float64: 
     return [float(metrics[k]) for k in sorted(metrics)] + stats_sums
 
 
+def run_reduction_step(case: dict, devices, shard: tuple[int, int] = (0, 1)) -> list[float]:
+    """A float32 step through the same `ShardedStep` that compiles in about a second: the global
+    batch's mean and mean square of every input, and a replicated state updated by them. It
+    checks the float32 cross-process reductions that the (float64) train-step comparison does not
+    run in float32. Returns the means, the mean squares (sorted by key) and the updated state."""
+    import jax
+    import jax.numpy as jnp
+
+    from borejax import train
+
+    keys = sorted(case)
+
+    def step(state, batch, rng, teacher_vars):
+        means = [jnp.mean(batch[k]) for k in keys]
+        squares = [jnp.mean(jnp.square(batch[k])) for k in keys]
+        return {"w": state["w"] * 0.5 + sum(means)}, {"means": jnp.stack(means), "squares": jnp.stack(squares)}
+
+    sharded = train.ShardedStep(step, train.make_mesh(devices))
+    index, count = shard
+    per = BATCH // count
+    local = {k: v[index * per:(index + 1) * per] for k, v in case.items()}
+    state = sharded.put_replicated({"w": np.ones((3,), np.float32)})
+    state, out = sharded(state, sharded.put_batch(local), jax.random.PRNGKey(0), None)
+    out, state = train.to_host(out), train.to_host(state)
+    assert all(np.asarray(x).dtype == np.float32 for x in (out["means"], out["squares"], state["w"]))
+    return [float(x) for x in np.concatenate([out["means"], out["squares"], state["w"]])]
+
+
 class _Optim:
     b1, b2 = 0.9, 0.999
 
