@@ -5,7 +5,7 @@
 Generates the synthetic dataset on first use, then trains the semantic teacher, stage 1 and
 stage 2 at 96x128, batch 4, in about 11 minutes on 2 CPU cores. Target: best validation AbsRel
 <= 0.15 on held-out synthetic scenes, 2x below the untrained network. Measured (BENCHMARKS.md):
-0.2249 against 0.2414 untrained (10 min 15 s, 2026-12-17), so the target is not reached yet.
+0.2237 against 0.2414 untrained (10-11 minutes, 2026-12-18), so the target is not reached yet.
 """
 
 from borejax.config import base_config
