@@ -22,6 +22,13 @@ def build_case(seed: int = 0) -> dict:
             "K": K, "pseudo_depth": pseudo}
 
 
+def _process_slice(case: dict, shard: tuple[int, int]) -> dict:
+    """This process's part of the global batch; `shard` = (process index, process count)."""
+    index, count = shard
+    per = BATCH // count
+    return {k: v[index * per:(index + 1) * per] for k, v in case.items()}
+
+
 def run_one_step(case: dict, devices, shard: tuple[int, int] = (0, 1), float64: bool = False) -> list[float]:
     """One stage-1 step on a ("data",) mesh of `devices`; returns values sensitive to the whole
     global batch: loss terms, gradient norm and sums of the updated BatchNorm statistics.
@@ -44,9 +51,7 @@ def run_one_step(case: dict, devices, shard: tuple[int, int] = (0, 1), float64: 
         case = {k: v.astype(np.float64) for k, v in case.items()}
     state = steps.TrainState.create(params, stats, train.make_optimizer(1e-4, _Cfg))
     step = train.ShardedStep(steps.make_depth_step(depth_net, pose_net, losses.LossWeights()), train.make_mesh(devices))
-    index, count = shard
-    per = BATCH // count
-    local = {k: v[index * per:(index + 1) * per] for k, v in case.items()}
+    local = _process_slice(case, shard)
     state, metrics = step(step.put_replicated(state), step.put_batch(local), jax.random.PRNGKey(1), None)
     metrics = train.to_host(metrics)
     stats_sums = [float(np.sum(np.asarray(x, np.float64))) for x in jax.tree_util.tree_leaves(
@@ -72,9 +77,7 @@ def run_reduction_step(case: dict, devices, shard: tuple[int, int] = (0, 1)) -> 
         return {"w": state["w"] * 0.5 + sum(means)}, {"means": jnp.stack(means), "squares": jnp.stack(squares)}
 
     sharded = train.ShardedStep(step, train.make_mesh(devices))
-    index, count = shard
-    per = BATCH // count
-    local = {k: v[index * per:(index + 1) * per] for k, v in case.items()}
+    local = _process_slice(case, shard)
     state = sharded.put_replicated({"w": np.ones((3,), np.float32)})
     state, out = sharded(state, sharded.put_batch(local), jax.random.PRNGKey(0), None)
     out, state = train.to_host(out), train.to_host(state)
