@@ -4,8 +4,9 @@ Examples::
 
     python -m borejax.train                                   # synthetic default, all stages
     python -m borejax.train --config configs/smoke.py --workdir /tmp/smoke
-    python -m borejax.train --config configs/nyu.py --workdir runs/nyu \
+    python -m borejax.train --config configs/nyu.py --workdir runs/nyu \\
         --config.data.root=/data/nyu_sc --config.stage=stage1
+    python -m borejax.train --config configs/smoke.py --help  # that config's fields and values
 
 Reads the dataset named by the config (the built-in synthetic one is generated on first use);
 writes into the workdir: `<stage>/checkpoints` (orbax, latest, for exact resume),
@@ -233,16 +234,17 @@ class Logger:
             self._tb.close()
 
 
-def plot_curves(workdir: pathlib.Path) -> pathlib.Path | None:
-    """Learning curves (train loss, validation AbsRel) of every stage as a PNG."""
-    path = workdir / "metrics.jsonl"
-    if not path.exists():
-        return None
+# One colour per stage in both panels (matplotlib's default cycle would give stage 1 a
+# different colour on the left, where the teacher's loss comes first, than on the right).
+STAGE_COLORS = {"teacher": "tab:blue", "stage1": "tab:orange", "stage2": "tab:green"}
+
+
+def curves_figure(records: list[dict]):
+    """The learning-curves figure of `metrics.jsonl` records: train loss and validation AbsRel."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    records = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
     fig, axes = plt.subplots(1, 2, figsize=(11, 4))
     # Stage 2 continues stage 1: draw it after stage 1's last step.
     stage1_steps = [r["step"] for r in records if r["stage"] == "stage1"]
@@ -250,10 +252,12 @@ def plot_curves(workdir: pathlib.Path) -> pathlib.Path | None:
     for stage in STAGES:
         tr = [r for r in records if r["stage"] == stage and r["kind"] == "train"]
         va = [r for r in records if r["stage"] == stage and r["kind"] == "val" and "abs_rel" in r]
+        color = STAGE_COLORS[stage]
         if tr:
-            axes[0].plot([r["step"] + offset[stage] for r in tr], [r["loss"] for r in tr], label=stage)
+            axes[0].plot([r["step"] + offset[stage] for r in tr], [r["loss"] for r in tr], color=color, label=stage)
         if va:
-            axes[1].plot([r["step"] + offset[stage] for r in va], [r["abs_rel"] for r in va], "o-", label=stage)
+            axes[1].plot([r["step"] + offset[stage] for r in va], [r["abs_rel"] for r in va], "o-", color=color,
+                         label=stage)
         untrained = [r for r in records if r["stage"] == stage and r["kind"] == "val_untrained"]
         if untrained:
             axes[1].axhline(untrained[-1]["abs_rel"], color="gray", ls="--", label="untrained")
@@ -264,6 +268,18 @@ def plot_curves(workdir: pathlib.Path) -> pathlib.Path | None:
         if ax.lines:
             ax.legend()
     fig.tight_layout()
+    return fig
+
+
+def plot_curves(workdir: pathlib.Path) -> pathlib.Path | None:
+    """Learning curves (train loss, validation AbsRel) of every stage as `workdir/curves.png`."""
+    path = workdir / "metrics.jsonl"
+    if not path.exists():
+        return None
+    records = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+    fig = curves_figure(records)
+    import matplotlib.pyplot as plt
+
     out = workdir / "curves.png"
     tmp = out.with_suffix(".tmp.png")
     fig.savefig(tmp, dpi=100)
@@ -545,23 +561,97 @@ def _export_final(best: pathlib.Path, export: pathlib.Path) -> None:
     os.replace(tmp, export)
 
 
+def _split_config_arg(argv: list[str]) -> tuple[str, list[str]]:
+    """(the --config file named in argv, or the default; argv without it). absl's `--config X`
+    and `--config=X` forms; the --config.FIELD overrides stay."""
+    path, rest, skip = str(DEFAULT_CONFIG), [], False
+    for i, a in enumerate(argv):
+        if skip:
+            skip = False
+        elif a in ("--config", "-config") and i + 1 < len(argv):
+            path, skip = argv[i + 1], True
+        elif a.startswith(("--config=", "-config=")):
+            path = a.split("=", 1)[1]
+        else:
+            rest.append(a)
+    return path, rest
+
+
+def load_config_file(path: str) -> ml_collections.ConfigDict:
+    """`get_config()` of a config file; TrainingError naming the file when it is missing or broken."""
+    import importlib.util
+
+    file = pathlib.Path(path).expanduser()
+    if not file.is_file():
+        known = ", ".join(sorted(f.name for f in (REPO_ROOT / "configs").glob("*.py")))
+        raise TrainingError(f"--config {path}: no such file (borejax's configs, in {REPO_ROOT / 'configs'}: {known})")
+    spec = importlib.util.spec_from_file_location(f"borejax_config_{file.stem}", file)
+    module = importlib.util.module_from_spec(spec)
+    try:
+        spec.loader.exec_module(module)
+        return module.get_config()
+    except Exception as exc:  # a user's file: any error in it is theirs to see, named
+        raise TrainingError(f"--config {path}: cannot load it ({type(exc).__name__}: {exc})") from None
+
+
+def config_fields(config: ml_collections.ConfigDict, prefix: str = "") -> list[tuple[str, Any]]:
+    """(dotted field name, value) of every leaf of a config, in ConfigDict order (sorted by name)."""
+    out = []
+    for key, value in config.items():
+        if isinstance(value, ml_collections.ConfigDict):
+            out.extend(config_fields(value, f"{prefix}{key}."))
+        else:
+            out.append((prefix + key, value))
+    return out
+
+
+def _check_overrides(argv: list[str], config: ml_collections.ConfigDict, path: str) -> None:
+    """Every --config.FIELD names a field of the config (ml_collections would raise a bare
+    AttributeError deep inside its flag parser)."""
+    import difflib
+
+    names = [name for name, _ in config_fields(config)]
+    groups = {name.rsplit(".", 1)[0] for name in names if "." in name}
+    for a in argv:
+        if not a.startswith("--config."):
+            continue
+        field = a[len("--config."):].split("=", 1)[0]
+        if field in names or field in groups:
+            continue
+        near = difflib.get_close_matches(field, names, n=3, cutoff=0.6)
+        hint = f"; did you mean {' or '.join(near)}?" if near else "; `--help` lists the fields"
+        raise TrainingError(f"{a}: {path} has no field {field!r}{hint}")
+
+
 def main(argv=None) -> int:
-    from absl import app, flags
+    from absl import flags
     from ml_collections import config_flags
 
     argv = sys.argv if argv is None else [sys.argv[0]] + list(argv)
     flags_ = flags.FlagValues()
-    # ml_collections finds the --config.FIELD overrides by scanning the argv it is given here.
-    config_flags.DEFINE_config_file("config", str(DEFAULT_CONFIG), "Training config file (configs/*.py).",
-                                    flag_values=flags_, lock_config=True, sys_argv=argv)
-    flags.DEFINE_string("workdir", "runs/default", "Where checkpoints, logs and exports go.", flag_values=flags_)
-    if any(a in ("-h", "--help", "--helpfull") for a in argv[1:]):
-        print(__doc__)
-        print(flags_.main_module_help() if hasattr(flags_, "main_module_help") else "")
-        print(f"  --config: config file (default {DEFAULT_CONFIG}); override fields with --config.FIELD=VALUE")
-        print("  --workdir: output directory (default runs/default)")
-        return 0
-    flags_(argv)
+    path, rest = _split_config_arg(argv[1:])
+    argv = argv[:1] + rest
+    try:
+        config = load_config_file(path)
+        if any(a in ("-h", "--help", "--helpfull") for a in argv[1:]):
+            print(__doc__)
+            print("Flags:")
+            print(f"  --config FILE     training config (default {DEFAULT_CONFIG})")
+            print("  --workdir DIR     checkpoints, logs and exports (default runs/default)")
+            print("  --config.FIELD=VALUE   override one config field")
+            print(f"\nConfig fields of {path} (values as that file sets them):")
+            for name, value in config_fields(config):
+                print(f"  {name} = {value!r}")
+            return 0
+        _check_overrides(argv[1:], config, path)
+        # ml_collections finds the --config.FIELD overrides by scanning the argv it is given here.
+        config_flags.DEFINE_config_dict("config", config, "Training config.", flag_values=flags_,
+                                        lock_config=True, sys_argv=argv)
+        flags.DEFINE_string("workdir", "runs/default", "Where checkpoints, logs and exports go.", flag_values=flags_)
+        flags_(argv)
+    except (flags.Error, TrainingError) as exc:  # each message names the flag or file
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
     enable_compilation_cache()
     maybe_initialize_distributed()
     try:

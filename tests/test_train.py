@@ -126,6 +126,68 @@ def test_summary_says_when_stage1_beat_stage2(tmp_path):
     assert only1[-1] == f"export: {tmp_path / 'export'} holds stage1/best"
 
 
+def test_help_lists_the_given_configs_fields(capsys):
+    from borejax import train
+
+    assert train.main(["--config", SMOKE, "--help"]) == 0
+    out = capsys.readouterr().out
+    # The docstring's continued command line is printed as two lines, not joined.
+    assert "--workdir runs/nyu \\\n        --config.data.root=" in out
+    assert f"Config fields of {SMOKE}" in out
+    smoke = train.load_config_file(SMOKE)
+    fields = dict(train.config_fields(smoke))
+    assert len(fields) > 30 and fields["data.height"] != train.load_config_file(str(train.DEFAULT_CONFIG)).data.height
+    for name in ("stage1.lr", "data.height", "loss.semantic", "data.synthetic.scenes"):
+        assert f"  {name} = {fields[name]!r}\n" in out
+    assert out.count("--workdir") >= 3 and out.count("  --workdir DIR") == 1
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--config.stage1.lrr=1"], "default.py has no field 'stage1.lrr'; did you mean stage1.lr"),
+    (["--config", SMOKE, "--config.stag", "stage1"], "smoke.py has no field 'stag'; did you mean stage"),
+    (["--config", "configs/nope.py"], "--config configs/nope.py: no such file (borejax's configs, in "),
+    (["--config=configs/nope.py", "--help"], "--config configs/nope.py: no such file"),
+    (["--config.stage1.lr=abc"], "flag --config.stage1.lr=abc: could not convert string to float"),
+    (["--workdirr", "x"], "Unknown command line flag 'workdirr'"),
+])
+def test_bad_flags_and_config_files_are_named(args, message, capsys, tmp_path):
+    from borejax import train
+
+    assert train.main(args + ["--workdir", str(tmp_path / "wd")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and message in err and "Traceback" not in err
+    assert not (tmp_path / "wd").exists()
+
+
+def test_broken_config_file_is_named(tmp_path, capsys):
+    from borejax import train
+
+    bad = tmp_path / "bad.py"
+    bad.write_text("def get_config():\n    return undefined_name\n")
+    assert train.main(["--config", str(bad)]) == 2
+    assert f"error: --config {bad}: cannot load it (NameError: " in capsys.readouterr().err
+
+
+def test_curves_use_one_colour_per_stage_in_both_panels():
+    from borejax.train import STAGE_COLORS, curves_figure
+
+    records = [{"stage": "teacher", "kind": "train", "step": s, "loss": 2.0 - 0.1 * s} for s in range(3)]
+    for stage in ("stage1", "stage2"):
+        records += [{"stage": stage, "kind": "train", "step": s, "loss": 0.3 - 0.01 * s} for s in range(4)]
+        records += [{"stage": stage, "kind": "val", "step": 3, "abs_rel": 0.23}]
+    records.append({"stage": "stage1", "kind": "val_untrained", "step": 0, "abs_rel": 0.24})
+    fig = curves_figure(records)
+    import matplotlib.colors as mcolors
+
+    colours = [{line.get_label(): mcolors.to_hex(line.get_color()) for line in ax.lines} for ax in fig.axes]
+    assert set(colours[0]) == {"teacher", "stage1", "stage2"} and set(colours[1]) == {"stage1", "stage2", "untrained"}
+    for stage in ("stage1", "stage2"):
+        assert colours[0][stage] == colours[1][stage] == mcolors.to_hex(STAGE_COLORS[stage])
+    assert colours[1]["stage2"] != colours[1]["stage1"]
+    # stage 2 is drawn after stage 1's last step
+    assert min(fig.axes[0].lines[2].get_xdata()) == 4
+
+
 @SMOKE_GROUP
 def test_kill9_then_resume_matches_uninterrupted(smoke_run, shared, tmp_path):
     """Kill the real CLI with SIGKILL once stage 1 has checkpointed, resume, compare to the
