@@ -63,6 +63,7 @@ def evaluate_depth(
     edges: str = "auto",
     max_batches: int | None = None,
     progress: bool = False,
+    baseline: bool = False,
 ) -> dict[str, Any]:
     """Depth metrics and DBE of ``model`` over ``batches`` (``eval_batches`` dicts).
 
@@ -76,10 +77,15 @@ def evaluate_depth(
       crop: False evaluates the whole image (keeping the dataset's cap).
       edges: GT edges for DBE: "auto" (the batch's ``edges`` if present, else Canny on GT depth),
         "dataset" (require them), "canny".
+      baseline: also score a constant prediction on the same pixels. With median scaling it is the
+        GT median everywhere: the score a network that learned nothing about the image's layout
+        gets, the reference a trained one must beat. Needs median scaling.
 
     Returns:
       ``{abs_diff, abs_rel, sq_rel, log10, rmse, rmse_log, a1, a2, a3, dbe_acc, dbe_comp}`` (means
-      over images; DBE over images whose GT has edges) plus ``num_images`` and ``edge_source``.
+      over images; DBE over images whose GT has edges) plus ``num_images`` and ``edge_source``;
+      with ``baseline``, ``constant``: the nine depth metrics of the constant prediction (it has
+      no edges, so no DBE).
     """
     from tqdm import tqdm
 
@@ -87,12 +93,15 @@ def evaluate_depth(
 
     if edges not in EDGE_SOURCES:
         raise ValueError(f"edges must be one of {EDGE_SOURCES}, got {edges!r}")
+    if baseline and not median_scaling:
+        raise ValueError("a constant prediction is a reference only with median scaling "
+                         "(without it its score is just its arbitrary value)")
     cap = max_depth if max_depth is not None else metrics.MAX_DEPTH.get(dataset, metrics.GENERIC_MAX_DEPTH)
     protocol = dataset if crop else "none"
     from borejax.infer import depth_forward
 
     forward = depth_forward()
-    rows, accs, comps, sources = [], [], [], set()
+    rows, const_rows, accs, comps, sources = [], [], [], [], set()
     pad_to = None
     for k, batch in enumerate(tqdm(batches, desc="evaluate", unit="batch", disable=not progress)):
         if max_batches is not None and k >= max_batches:
@@ -106,6 +115,9 @@ def evaluate_depth(
         pred = np.asarray(forward(model, variables, img))[:n]
         rows.append(metrics.depth_errors_per_image(gt, pred, protocol, median_scaling,
                                                    min_depth=min_depth, max_depth=cap))
+        if baseline:
+            const_rows.append(metrics.depth_errors_per_image(gt, np.ones_like(pred), protocol, True,
+                                                             min_depth=min_depth, max_depth=cap))
         if not dbe:
             continue
         have = "edges" in batch and edges != "canny"
@@ -119,16 +131,21 @@ def evaluate_depth(
             if math.isfinite(acc):
                 accs.append(acc)
                 comps.append(comp)
-    per_image = np.concatenate(rows) if rows else np.zeros((0, len(metrics.METRIC_NAMES)), np.float32)
-    valid = per_image[~np.isnan(per_image).any(axis=1)]
-    out: dict[str, Any] = {
-        name: (float(valid[:, i].astype(np.float64).mean()) if len(valid) else float("nan"))
-        for i, name in enumerate(metrics.METRIC_NAMES)
-    }
+    empty = np.zeros((0, len(metrics.METRIC_NAMES)), np.float32)
+    per_image = np.concatenate(rows) if rows else empty
+
+    def means(table: np.ndarray) -> dict[str, float]:
+        valid = table[~np.isnan(table).any(axis=1)]
+        return {name: (float(valid[:, i].astype(np.float64).mean()) if len(valid) else float("nan"))
+                for i, name in enumerate(metrics.METRIC_NAMES)}
+
+    out: dict[str, Any] = means(per_image)
     out["dbe_acc"] = float(np.mean(accs)) if accs else float("nan")
     out["dbe_comp"] = float(np.mean(comps)) if comps else float("nan")
     out["num_images"] = int(per_image.shape[0])
     out["edge_source"] = " + ".join(sorted(sources)) if sources else "none"
+    if baseline:
+        out["constant"] = means(np.concatenate(const_rows) if const_rows else empty)
     return out
 
 
@@ -167,6 +184,10 @@ def depth_batches(dataset: str, data_dir: str | None, *, height: int, width: int
     return data_dir, batches
 
 
+def _json_numbers(values: Mapping[str, float]) -> dict:
+    return {k: (None if isinstance(v, float) and math.isnan(v) else v) for k, v in values.items()}
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="python -m borejax.evaluate",
@@ -194,6 +215,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--edges", choices=EDGE_SOURCES, default="auto",
                    help="DBE ground-truth edges: dataset edge maps, Canny on GT depth, or auto (default)")
     p.add_argument("--no-dbe", action="store_true", help="skip the depth boundary error")
+    p.add_argument("--baseline", action="store_true",
+                   help="also score a constant prediction (median-scaled: the GT median everywhere), "
+                        "the reference a trained network must beat")
     p.add_argument("--json", help="also write the results to this JSON file")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     return p
@@ -219,6 +243,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         for flag, v in (("--height", height), ("--width", width)):
             if v <= 0 or v % 32:
                 raise UserError(f"{flag} {v}: the network needs a positive multiple of 32")
+        if args.baseline and args.no_median_scaling:
+            raise UserError("--baseline needs median scaling (drop --no-median-scaling)")
         try:
             data_dir, batches = depth_batches(args.dataset, args.data_dir, height=height, width=width,
                                               batch_size=args.batch_size, split_file=args.split_file,
@@ -227,7 +253,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 variables, model, batches, protocol, median_scaling=not args.no_median_scaling,
                 crop=not args.no_crop, min_depth=args.min_depth,
                 max_depth=args.max_depth if args.max_depth is not None else cap, dbe=not args.no_dbe,
-                edges=args.edges, progress=not args.no_progress)
+                edges=args.edges, progress=not args.no_progress, baseline=args.baseline)
         except (DataError, ValueError) as exc:
             raise UserError(str(exc)) from None
         if results["num_images"] == 0:
@@ -236,11 +262,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     table = {k: v for k, v in results.items() if k in metrics.METRIC_NAMES + metrics.DBE_NAMES}
+    const = results.get("constant")
     print(f"{args.dataset}: {results['num_images']} images at {height}x{width}, "
           f"median scaling {'off' if args.no_median_scaling else 'on'}, "
           f"crop {'off' if args.no_crop else 'on'}, depth in ({args.min_depth}, "
           f"{args.max_depth if args.max_depth is not None else cap}) m, DBE edges: {results['edge_source']}")
-    print(metrics.format_table(table))
+    print(metrics.format_table({"network": table, "constant prediction": const} if const else table))
     if json_path is not None:
         record = {
             "checkpoint": str(args.checkpoint), "dataset": args.dataset, "data_dir": str(data_dir),
@@ -250,8 +277,10 @@ def main(argv: Sequence[str] | None = None) -> int:
                          "max_depth": args.max_depth if args.max_depth is not None else cap,
                          "dbe_edges": results["edge_source"]},
             "num_images": results["num_images"],
-            "metrics": {k: (None if isinstance(v, float) and math.isnan(v) else v) for k, v in table.items()},
+            "metrics": _json_numbers(table),
         }
+        if const:
+            record["constant_prediction"] = _json_numbers(const)
         write_text(json_path, json.dumps(record, indent=2) + "\n")
         print(f"wrote {json_path}")
     return 0

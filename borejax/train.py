@@ -258,9 +258,10 @@ def curves_figure(records: list[dict]):
         if va:
             axes[1].plot([r["step"] + offset[stage] for r in va], [r["abs_rel"] for r in va], "o-", color=color,
                          label=stage)
-        untrained = [r for r in records if r["stage"] == stage and r["kind"] == "val_untrained"]
-        if untrained:
-            axes[1].axhline(untrained[-1]["abs_rel"], color="gray", ls="--", label="untrained")
+        for kind, ls, label in (("val_untrained", "--", "untrained"), ("val_constant", ":", "constant prediction")):
+            ref = [r for r in records if r["stage"] == stage and r["kind"] == kind]
+            if ref:
+                axes[1].axhline(ref[-1]["abs_rel"], color="gray", ls=ls, label=label)
     axes[0].set(title="training loss", xlabel="step (stage 2 after stage 1)", yscale="log")
     axes[1].set(title="validation AbsRel (median-scaled)", xlabel="step (stage 2 after stage 1)")
     for ax in axes:
@@ -291,10 +292,12 @@ def plot_curves(workdir: pathlib.Path) -> pathlib.Path | None:
 # --------------------------------------------------------------------------------------------
 # validation
 
-def validate(depth_net: DepthNet, variables: PyTree, root: pathlib.Path, config) -> tuple[dict, np.ndarray]:
+def validate(depth_net: DepthNet, variables: PyTree, root: pathlib.Path, config,
+             baseline: bool = False) -> tuple[dict, np.ndarray]:
     """Depth metrics (median-scaled) and DBE on the validation scenes, through the same
     `borejax.evaluate.evaluate_depth` as `python -m borejax.evaluate`; also returns the depth of
-    the first `num_val_images` frames for TensorBoard."""
+    the first `num_val_images` frames for TensorBoard. With `baseline`, the values also hold
+    `constant`: a constant prediction's metrics on the same frames."""
     from borejax.data import pipeline
     from borejax.evaluate import evaluate_depth
     from borejax.infer import depth_forward
@@ -304,19 +307,21 @@ def validate(depth_net: DepthNet, variables: PyTree, root: pathlib.Path, config)
                                      batch_size=config.data.val_batch_size)
 
     result = evaluate_depth(variables, depth_net, batches(), config.data.val_protocol,
-                            max_batches=config.data.val_max_batches or None)
+                            max_batches=config.data.val_max_batches or None, baseline=baseline)
     if not result.get("num_images"):
         raise TrainingError(f"{root}: the validation split has no images (check training/val.txt)")
     first = next(batches())
     shown = np.asarray(depth_forward()(depth_net, variables, np.asarray(first["img"], np.float32)))
     values = {k: float(v) for k, v in result.items() if isinstance(v, (int, float))}
+    if baseline:
+        values["constant"] = result["constant"]
     return values, shown[: config.data.num_val_images, ..., 0]
 
 
 def format_row(stage: str, epoch: int, values: dict) -> str:
     keys = ["abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3", "dbe_acc", "dbe_comp"]
     head = " ".join(f"{k:>9}" for k in keys)
-    vals = " ".join(f"{values.get(k, float('nan')):9.4f}" for k in keys)
+    vals = " ".join(f"{values[k]:9.4f}" if k in values else f"{'-':>9}" for k in keys)
     return f"[{stage} epoch {epoch}] validation\n  {head}\n  {vals}"
 
 
@@ -402,12 +407,17 @@ def run_stage(stage: str, config, workdir: pathlib.Path, root: pathlib.Path, mes
         mngr.wait_until_finished()
 
     if stage == "stage1" and start == 0 and pid == 0:
-        # The untrained network's score: the reference that "it learns" is measured against.
+        # The references that "it learns" is measured against: the untrained network, and a
+        # constant prediction (the GT median everywhere, after median scaling).
         val, _ = validate(depth_net, to_host({"params": state.params["depth"],
-                                            "batch_stats": state.batch_stats["depth"]}), root, config)
+                                            "batch_stats": state.batch_stats["depth"]}), root, config,
+                          baseline=True)
+        const = val.pop("constant")
         logger.scalars(stage, 0, val, kind="val_untrained")
-        meta["untrained_val"] = val
+        logger.scalars(stage, 0, const, kind="val_constant")
+        meta["untrained_val"], meta["constant_val"] = val, const
         print(format_row(stage, 0, val).replace("validation", "validation (untrained)"), flush=True)
+        print(format_row(stage, 0, const).replace("validation", "validation (constant prediction)"), flush=True)
 
     bar = tqdm(total=total_steps, initial=start, desc=stage, disable=pid != 0, dynamic_ncols=True,
                file=sys.stdout)
@@ -451,7 +461,7 @@ def run_stage(stage: str, config, workdir: pathlib.Path, root: pathlib.Path, mes
     elapsed = time.time() - t0
     summary = {"stage": stage, "steps": total_steps, "best_metric": meta["best_metric"],
                "best_epoch": meta["best_epoch"], "best_val": meta.get("best_val"),
-               "untrained_val": meta.get("untrained_val"),
+               "untrained_val": meta.get("untrained_val"), "constant_val": meta.get("constant_val"),
                "seconds_this_run": elapsed, "compiles": sharded.cache_size()}
     mngr.close()
     if pid == 0:
@@ -679,9 +689,10 @@ def summary_lines(results: dict, workdir: pathlib.Path) -> list[str]:
             lines.append(f"{stage}: {r.get('steps')} steps, no validation AbsRel")
             continue
         line = f"{stage}: best validation AbsRel {best:.4f} (epoch {r.get('best_epoch')})"
-        untrained = (r.get("untrained_val") or {}).get("abs_rel")
-        if untrained is not None:
-            line += f"; untrained {untrained:.4f}"
+        for key, what in (("untrained_val", "untrained"), ("constant_val", "constant prediction")):
+            ref = (r.get(key) or {}).get("abs_rel")
+            if ref is not None:
+                line += f"; {what} {ref:.4f}"
         lines.append(line)
     last = exported_stage(results)
     if last:

@@ -61,6 +61,31 @@ def test_library_matches_metrics_module(data):
     raw = evaluate.evaluate_depth(variables, model, _batches(root), "folder", median_scaling=False,
                                   max_depth=10.0, dbe=False)
     assert raw["abs_rel"] != pytest.approx(res["abs_rel"]) and np.isnan(raw["dbe_acc"])
+    with pytest.raises(ValueError, match="only with median scaling"):
+        evaluate.evaluate_depth(variables, model, _batches(root), "folder", median_scaling=False, baseline=True)
+
+
+def test_baseline_is_the_gt_median_everywhere(data):
+    root, _ = data
+    variables = random_depthnet_variables(seed=5)
+    res = evaluate.evaluate_depth(variables, DepthNet(), _batches(root), "folder", max_depth=10.0, dbe=False,
+                                  baseline=True)
+    const = res["constant"]
+    assert set(const) == set(metrics.METRIC_NAMES)
+    # By hand: each image's valid GT, its lower median as the prediction, relative error, mean.
+    rels, a1s = [], []
+    for batch in _batches(root):
+        for g in batch["depth"]:
+            g = g[(g > 0.1) & (g < 10.0)].astype(np.float64)
+            med = np.sort(g)[(g.size - 1) // 2]
+            rels.append(np.mean(np.abs(g - med) / g))
+            a1s.append(np.mean(np.maximum(g / med, med / g) < 1.25))
+    assert len(rels) == 3
+    assert const["abs_rel"] == pytest.approx(np.mean(rels), rel=1e-5)
+    assert const["a1"] == pytest.approx(np.mean(a1s), rel=1e-6)
+    # the network's own numbers are the ones without the baseline
+    plain = evaluate.evaluate_depth(variables, DepthNet(), _batches(root), "folder", max_depth=10.0, dbe=False)
+    assert all(res[k] == plain[k] for k in metrics.METRIC_NAMES)
 
 
 def test_cli_table_and_json(data, tmp_path, capsys):
@@ -68,11 +93,14 @@ def test_cli_table_and_json(data, tmp_path, capsys):
     out = tmp_path / "res.json"
     rc = evaluate.main(["--checkpoint", str(ckpt), "--dataset", "nyu", "--data-dir", str(root), "--height", str(H),
                         "--width", str(W), "--batch-size", str(BATCH), "--json", str(out), "--no-crop",
-                        "--no-progress"])
+                        "--no-progress", "--baseline"])
     assert rc == 0
     text = capsys.readouterr().out
     assert "abs_rel" in text and "dbe_acc" in text and "Canny on GT depth" in text
+    assert "network" in text and "constant prediction" in text
     record = json.loads(out.read_text())
+    assert set(record["constant_prediction"]) == set(metrics.METRIC_NAMES)
+    assert record["constant_prediction"]["abs_rel"] != pytest.approx(record["metrics"]["abs_rel"])
     assert record["num_images"] == 3 and record["protocol"]["max_depth"] == 10.0
     assert record["protocol"]["crop"] is False and record["protocol"]["median_scaling"] is True
     assert set(metrics.METRIC_NAMES) <= set(record["metrics"]) and "dbe_comp" in record["metrics"]
@@ -84,6 +112,7 @@ def test_cli_table_and_json(data, tmp_path, capsys):
     cropped = json.loads(out2.read_text())
     assert cropped["protocol"]["crop"] is True and cropped["metrics"]["dbe_acc"] is None
     assert cropped["metrics"]["abs_rel"] != pytest.approx(record["metrics"]["abs_rel"])
+    assert "constant_prediction" not in cropped
 
 
 def test_bad_inputs(data, tmp_path, capsys):
@@ -99,3 +128,6 @@ def test_bad_inputs(data, tmp_path, capsys):
     assert evaluate.main(["--checkpoint", str(ckpt), "--data-dir", str(root), "--json",
                           str(tmp_path / "no" / "r.json")] + base) != 0
     assert "r.json" in capsys.readouterr().err
+    assert evaluate.main(["--checkpoint", str(ckpt), "--data-dir", str(root), "--baseline",
+                          "--no-median-scaling"] + base) == 2
+    assert "--baseline needs median scaling" in capsys.readouterr().err

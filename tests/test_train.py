@@ -76,9 +76,14 @@ def test_smoke_trains_all_stages_and_writes_outputs(smoke_run):
     s1 = json.loads((wd / "stage1" / "done.json").read_text())
     assert np.isfinite(s1["best_metric"]) and 0 < s1["best_metric"] < 10
     assert {"abs_rel", "a1", "dbe_acc", "dbe_comp"} <= set(s1["best_val"])
+    # The two references: the untrained network, and a constant prediction (no DBE: no edges).
+    assert {"abs_rel", "dbe_acc"} <= set(s1["untrained_val"])
+    assert "abs_rel" in s1["constant_val"] and "dbe_acc" not in s1["constant_val"]
+    assert s1["constant_val"]["abs_rel"] != s1["untrained_val"]["abs_rel"]
     records = [json.loads(x) for x in (wd / "metrics.jsonl").read_text().splitlines()]
     assert {r["stage"] for r in records} == {"teacher", "stage1", "stage2"}
     assert any(r["kind"] == "val" and "abs_rel" in r for r in records)
+    assert [r["abs_rel"] for r in records if r["kind"] == "val_constant"] == [s1["constant_val"]["abs_rel"]]
     assert all(np.isfinite(r["loss"]) for r in records if r["kind"] == "train")
     stage2 = [r for r in records if r["stage"] == "stage2" and r["kind"] == "train"]
     assert stage2 and all(r["semantic"] > 0 for r in stage2)  # L_sem is active in stage 2 only
@@ -111,11 +116,12 @@ def test_summary_says_when_stage1_beat_stage2(tmp_path):
     from borejax.train import summary_lines
 
     results = {"teacher": {"steps": 60, "best_metric": None},
-               "stage1": {"steps": 170, "best_metric": 0.2230, "best_epoch": 3, "untrained_val": {"abs_rel": 0.2414}},
+               "stage1": {"steps": 170, "best_metric": 0.2230, "best_epoch": 3, "untrained_val": {"abs_rel": 0.2414},
+                          "constant_val": {"abs_rel": 0.2276}},
                "stage2": {"steps": 50, "best_metric": 0.2278, "best_epoch": 1}}
     lines = summary_lines(results, tmp_path)
     assert lines[:3] == ["teacher: 60 steps (segmentation; no depth validation)",
-                         "stage1: best validation AbsRel 0.2230 (epoch 3); untrained 0.2414",
+                         "stage1: best validation AbsRel 0.2230 (epoch 3); untrained 0.2414; constant prediction 0.2276",
                          "stage2: best validation AbsRel 0.2278 (epoch 1)"]
     assert lines[3] == f"export: {tmp_path / 'export'} holds stage2/best"
     assert lines[4].startswith("note: stage 1's best (0.2230) beat stage 2's (0.2278)")
@@ -176,11 +182,12 @@ def test_curves_use_one_colour_per_stage_in_both_panels():
         records += [{"stage": stage, "kind": "train", "step": s, "loss": 0.3 - 0.01 * s} for s in range(4)]
         records += [{"stage": stage, "kind": "val", "step": 3, "abs_rel": 0.23}]
     records.append({"stage": "stage1", "kind": "val_untrained", "step": 0, "abs_rel": 0.24})
+    records.append({"stage": "stage1", "kind": "val_constant", "step": 0, "abs_rel": 0.228})
     fig = curves_figure(records)
     import matplotlib.colors as mcolors
 
     colours = [{line.get_label(): mcolors.to_hex(line.get_color()) for line in ax.lines} for ax in fig.axes]
-    assert set(colours[0]) == {"teacher", "stage1", "stage2"} and set(colours[1]) == {"stage1", "stage2", "untrained"}
+    assert set(colours[0]) == {"teacher", "stage1", "stage2"} and set(colours[1]) == {"stage1", "stage2", "untrained", "constant prediction"}
     for stage in ("stage1", "stage2"):
         assert colours[0][stage] == colours[1][stage] == mcolors.to_hex(STAGE_COLORS[stage])
     assert colours[1]["stage2"] != colours[1]["stage1"]
