@@ -383,9 +383,12 @@ def run_stage(stage: str, config, workdir: pathlib.Path, root: pathlib.Path, mes
         step_fn = steps.make_depth_step(depth_net, pose_net, loss_weights(config, stage), teacher)
 
     sharded = ShardedStep(step_fn, mesh)
+    # Synchronous saves: the loop waits for each one anyway, so a checkpoint is complete on disk
+    # before the next step runs. With asynchronous ones orbax counted that wait as "waiting for
+    # previous save" and logged a warning into the progress bar at the next save.
     mngr = ocp.CheckpointManager(
         (stage_dir / "checkpoints").resolve(),
-        options=ocp.CheckpointManagerOptions(max_to_keep=1, create=True))
+        options=ocp.CheckpointManagerOptions(max_to_keep=1, create=True, enable_async_checkpointing=False))
     meta = {"epoch": 0, "best_metric": None, "best_epoch": None}
     start = 0
     if mngr.latest_step() is not None:

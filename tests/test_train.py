@@ -218,6 +218,8 @@ def test_kill9_then_resume_matches_uninterrupted(smoke_run, shared, tmp_path):
     res = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=600)
     assert res.returncode == 0, res.stderr[-3000:]
     assert "resumed from step" in res.stdout
+    # Synchronous saves: orbax's "waiting for previous save" warning no longer breaks the bar.
+    assert "Waiting for previous save" not in res.stderr
     for a, b in zip(_final_params(smoke_run["workdir"]), _final_params(workdir)):
         np.testing.assert_allclose(b, a, rtol=0, atol=1e-6)
 
