@@ -63,8 +63,9 @@ def base_config() -> ml_collections.ConfigDict:
     c.loss.normal_rank = 0.0
 
     # Per stage: epochs and steps per epoch (0 = one pass over the training samples).
-    # The synthetic default is sized to finish in <= 20 minutes on 2 CPU cores (about 3 s per
-    # stage-1 step at 96x128); lr 2e-4 instead of the paper's 1e-4 for that short schedule.
+    # The synthetic default is sized to finish in <= 20 minutes on 2 CPU cores (10-11 minutes
+    # with a cold compilation cache, 1.2-1.7 s per stage-1 step at 96x128 on the AVX-512 host;
+    # BENCHMARKS.md); lr 2e-4 instead of the paper's 1e-4 for that short schedule.
     c.teacher = ml_collections.ConfigDict(dict(epochs=1, steps_per_epoch=60, lr=3e-4))
     c.stage1 = ml_collections.ConfigDict(dict(epochs=2, steps_per_epoch=85, lr=2e-4))
     c.stage2 = ml_collections.ConfigDict(dict(epochs=1, steps_per_epoch=50, lr=1e-4))
