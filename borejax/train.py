@@ -624,7 +624,8 @@ def _check_overrides(argv: list[str], config: ml_collections.ConfigDict, path: s
     import difflib
 
     names = [name for name, _ in config_fields(config)]
-    groups = {name.rsplit(".", 1)[0] for name in names if "." in name}
+    # a group may be set as a whole (`--config.stage1='{...}'`): every dotted prefix is a field too
+    groups = {".".join(parts[:i]) for parts in (n.split(".") for n in names) for i in range(1, len(parts))}
     for a in argv:
         if not a.startswith("--config."):
             continue
