@@ -1,5 +1,6 @@
 """`import borejax` sets its XLA:CPU default flags unless the user has chosen otherwise; `python -m
-borejax.train` restarts itself with jemalloc or glibc's huge pages for malloc (borejax/hostmem.py)."""
+borejax.train` restarts itself with jemalloc or glibc's huge pages for malloc (borejax/hostmem.py);
+tools/gpu_check.sh prepares the dependency pin it needs."""
 
 import json
 import os
@@ -137,3 +138,18 @@ def test_restart_with_jemalloc_keeps_temporaries():
     # fresh block (seen: 2 calls in 30), hence the median.
     name, pages, faults = _run_restarted()
     assert name == "jemalloc" and sorted(faults)[len(faults) // 2] < pages // 100, (faults, pages)
+
+
+def test_gpu_check_script_prepares_the_pinned_ml_collections():
+    """tools/gpu_check.sh parses as bash, and the wheel its header tells a session to download is
+    the ml_collections version pyproject pins (the device image lacks that package)."""
+    import pathlib
+    import re
+    import tomllib
+
+    repo = pathlib.Path(__file__).resolve().parents[1]
+    script = repo / "tools" / "gpu_check.sh"
+    subprocess.run(["bash", "-n", str(script)], check=True)
+    deps = tomllib.loads((repo / "pyproject.toml").read_text())["project"]["dependencies"]
+    pins = {m[1].replace("-", "_").lower(): m[2] for m in (re.fullmatch(r"([A-Za-z0-9_.-]+)==(\S+)", d) for d in deps)}
+    assert f"-d .whl ml_collections=={pins['ml_collections']}" in script.read_text()
