@@ -23,6 +23,10 @@ for metric models), valid ground truth 0.1 m < gt < cap, NYU crop rows 45:471 x 
 80 m (folder) caps; ``--no-crop``, ``--min-depth`` and ``--max-depth`` override. DBE follows the
 iBims-1 script v0.9; its GT edges are the dataset's edge maps where it has them (iBims-1) and Canny
 on the GT depth otherwise (``--edges canny`` forces the latter); the source is printed and stored.
+
+Network input size: ``--height``/``--width``, else the size a borejax checkpoint was trained at
+(its ``borejax.json``), else the dataset's usual size (256x320; KITTI 256x832). So a training
+workdir is evaluated at its validation size by default, as ``borejax.infer`` runs it.
 """
 
 from __future__ import annotations
@@ -204,8 +208,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--split-file", help="NYU splits.mat / KITTI Eigen list, where the dataset needs one")
     p.add_argument("--gt-root", help="KITTI: data_depth_annotated root for the improved ground truth")
     p.add_argument("--depth-scale", type=float, help="GT png counts per metre (default per dataset)")
-    p.add_argument("--height", type=int, help="network input height, multiple of 32 (default per dataset)")
-    p.add_argument("--width", type=int, help="network input width, multiple of 32 (default per dataset)")
+    p.add_argument("--height", type=int, help="network input height, multiple of 32 (default: the size the "
+                                              "checkpoint was trained at, else per dataset)")
+    p.add_argument("--width", type=int, help="network input width, multiple of 32 (default: as --height)")
     p.add_argument("--batch-size", type=int, default=4, help="images per forward pass (default 4)")
     p.add_argument("--limit", type=int, help="evaluate only the first N images")
     p.add_argument("--no-median-scaling", action="store_true", help="compare raw predictions (metric models)")
@@ -238,8 +243,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         if json_path is not None and not json_path.parent.is_dir():
             raise UserError(f"--json {json_path}: folder {json_path.parent} does not exist")
         model, variables, meta = load_depthnet(args.checkpoint)
-        height = args.height or h_def
-        width = args.width or w_def
+        # A borejax training run records its input size; converted official weights do not, and
+        # were trained at the dataset's usual size. The same default as borejax.infer.
+        height = args.height or int(meta.get("height", h_def))
+        width = args.width or int(meta.get("width", w_def))
         for flag, v in (("--height", height), ("--width", width)):
             if v <= 0 or v % 32:
                 raise UserError(f"{flag} {v}: the network needs a positive multiple of 32")

@@ -131,3 +131,16 @@ def test_bad_inputs(data, tmp_path, capsys):
     assert evaluate.main(["--checkpoint", str(ckpt), "--data-dir", str(root), "--baseline",
                           "--no-median-scaling"] + base) == 2
     assert "--baseline needs median scaling" in capsys.readouterr().err
+
+
+def test_default_size_is_the_checkpoints_training_size(data, tmp_path, capsys):
+    """No --height/--width: a checkpoint that records its training size is evaluated at it."""
+    from borejax import checkpoint
+
+    root, _ = data
+    ckpt = tmp_path / "trained"
+    checkpoint.save_variables(ckpt, random_depthnet_variables(seed=5),
+                              {"model": "depthnet", "encoder": "mpvit_tiny", "height": H, "width": W})
+    assert evaluate.main(["--checkpoint", str(ckpt), "--dataset", "folder", "--data-dir", str(root),
+                          "--batch-size", str(BATCH), "--no-progress", "--no-dbe"]) == 0
+    assert f"3 images at {H}x{W}," in capsys.readouterr().out
