@@ -47,6 +47,7 @@ from borejax.models import DepthNet, PoseNet, SegNet, init_variables
 PyTree = Any
 REPO_ROOT = pathlib.Path(__file__).resolve().parents[1]
 DEFAULT_CONFIG = REPO_ROOT / "configs" / "default.py"
+DEFAULT_WORKDIR = "runs/default"
 STAGES = ("teacher", "stage1", "stage2")
 
 
@@ -651,7 +652,7 @@ def main(argv=None) -> int:
             print(__doc__)
             print("Flags:")
             print(f"  --config FILE     training config (default {DEFAULT_CONFIG})")
-            print("  --workdir DIR     checkpoints, logs and exports (default runs/default)")
+            print(f"  --workdir DIR     checkpoints, logs and exports (default {DEFAULT_WORKDIR})")
             print("  --config.FIELD=VALUE   override one config field")
             print(f"\nConfig fields of {path} (values as that file sets them):")
             for name, value in config_fields(config):
@@ -661,7 +662,7 @@ def main(argv=None) -> int:
         # ml_collections finds the --config.FIELD overrides by scanning the argv it is given here.
         config_flags.DEFINE_config_dict("config", config, "Training config.", flag_values=flags_,
                                         lock_config=True, sys_argv=argv)
-        flags.DEFINE_string("workdir", "runs/default", "Where checkpoints, logs and exports go.", flag_values=flags_)
+        flags.DEFINE_string("workdir", DEFAULT_WORKDIR, "Where checkpoints, logs and exports go.", flag_values=flags_)
         flags_(argv)
     except (flags.Error, TrainingError) as exc:  # each message names the flag or file
         print(f"error: {exc}", file=sys.stderr)
