@@ -153,3 +153,41 @@ def test_gpu_check_script_prepares_the_pinned_ml_collections():
     deps = tomllib.loads((repo / "pyproject.toml").read_text())["project"]["dependencies"]
     pins = {m[1].replace("-", "_").lower(): m[2] for m in (re.fullmatch(r"([A-Za-z0-9_.-]+)==(\S+)", d) for d in deps)}
     assert f"-d .whl ml_collections=={pins['ml_collections']}" in script.read_text()
+
+
+def test_lock_file_is_exactly_the_closure_of_pyprojects_pins():
+    """requirements-lock.txt pins what pyproject pins (same versions), every requirement of a
+    locked package, and nothing that no pin needs (a dropped dependency leaves no stale lines)."""
+    import importlib.metadata as md
+    import pathlib
+    import tomllib
+
+    from packaging.requirements import Requirement
+    from packaging.utils import canonicalize_name
+
+    repo = pathlib.Path(__file__).resolve().parents[1]
+    project = tomllib.loads((repo / "pyproject.toml").read_text())["project"]
+    roots = [Requirement(r) for r in project["dependencies"]]
+    roots += [Requirement(r) for extra in project["optional-dependencies"].values() for r in extra]
+    lock = {}
+    for line in (repo / "requirements-lock.txt").read_text().splitlines():
+        name, version = line.split("==")
+        lock[canonicalize_name(name)] = version
+    for req in roots:
+        locked = lock.get(canonicalize_name(req.name))
+        assert locked and req.specifier.contains(locked), f"pyproject pins {req}, the lock {locked}"
+    # walk (package, extra) pairs: orbax needs etils[epath], which brings packages etils alone does not
+    needed, seen, todo = set(), set(), [(canonicalize_name(r.name), e) for r in roots for e in {"", *r.extras}]
+    while todo:
+        name, extra = todo.pop()
+        if (name, extra) in seen:
+            continue
+        seen.add((name, extra))
+        needed.add(name)
+        assert name in lock, f"{name} is required but not in requirements-lock.txt"
+        assert md.version(name) == lock[name], f"{name}: installed {md.version(name)}, locked {lock[name]}"
+        for text in md.requires(name) or []:
+            req = Requirement(text)
+            if req.marker is None or req.marker.evaluate({"extra": extra}):
+                todo += [(canonicalize_name(req.name), e) for e in {"", *req.extras}]
+    assert set(lock) - needed == set(), "locked but required by nothing that pyproject pins"
