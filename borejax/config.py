@@ -23,7 +23,7 @@ def base_config() -> ml_collections.ConfigDict:
     # Sizes of the built-in synthetic dataset (borejax.data.synthetic.SyntheticConfig fields);
     # a non-default set is cached beside the default one.
     c.data.synthetic = ml_collections.ConfigDict(dict(
-        scenes=10, val_scenes=2, test_scenes=2, frames=48, test_frames=20, height=128, width=160, seed=0))
+        scenes=100, val_scenes=8, test_scenes=4, frames=10, test_frames=20, height=128, width=160, seed=0))
     c.data.pseudo_dir = "pseudo_depth"
     c.data.augment = True
     c.data.num_workers = 2
@@ -63,8 +63,8 @@ def base_config() -> ml_collections.ConfigDict:
     c.loss.normal_rank = 0.0
 
     # Per stage: epochs and steps per epoch (0 = one pass over the training samples).
-    # The synthetic default is sized to finish in <= 20 minutes on 2 CPU cores (10-11 minutes
-    # with a cold compilation cache, 1.2-1.7 s per stage-1 step at 96x128 on the AVX-512 host;
+    # The synthetic default is sized to finish in <= 20 minutes on 2 CPU cores (10-14 minutes
+    # with a cold compilation cache, 1.2-1.9 s per stage-1 step at 96x128 on the AVX-512 host;
     # BENCHMARKS.md); lr 2e-4 instead of the paper's 1e-4 for that short schedule.
     c.teacher = ml_collections.ConfigDict(dict(epochs=1, steps_per_epoch=60, lr=3e-4))
     c.stage1 = ml_collections.ConfigDict(dict(epochs=2, steps_per_epoch=85, lr=2e-4))

@@ -112,7 +112,7 @@ def dataset_root(config: ml_collections.ConfigDict) -> pathlib.Path:
         from borejax.data import synthetic
         synth = synthetic.SyntheticConfig(**dict(config.data.synthetic))
         root = pathlib.Path(config.data.root).expanduser() if config.data.root else synthetic.default_cache_dir()
-        if synth != synthetic.SyntheticConfig():
+        if synth != synthetic.BUILTIN:
             # Non-default sizes (e.g. the smoke config) live beside the default set, never over it.
             root = root.with_name(f"{root.name}-{hashlib.sha1(synth.to_json().encode()).hexdigest()[:10]}")
         return synthetic.ensure_default_dataset(root, config=synth)

@@ -244,3 +244,11 @@ def test_cli_errors(tmp_path):
     (tmp_path / "exists").mkdir()
     with pytest.raises(SystemExit):
         S.main(["--output", str(tmp_path / "exists"), "--scenes", "1", "--frames", "3", "--no-progress"])
+
+
+def test_training_config_names_the_default_dataset():
+    """base_config's data.synthetic is the built-in set, field for field: the trainer keeps it at
+    the plain cache path (train.dataset_root), not beside it under a hash."""
+    from borejax.config import base_config
+
+    assert S.SyntheticConfig(**dict(base_config().data.synthetic)) == S.BUILTIN != S.SyntheticConfig()

@@ -78,9 +78,8 @@ _EPS = 1e-6
 
 @dataclasses.dataclass(frozen=True)
 class SyntheticConfig:
-    """Sizes of a synthetic dataset. The defaults are the built-in training set (about 35 s of CPU
-    time, well under 2 minutes on 2 cores): 10 training scenes and 2 validation scenes of 48 frames
-    at 128x160, and 2 held-out scenes of 20 frames for `testing/`."""
+    """Sizes of a synthetic dataset (`python -m borejax.data.synthetic`'s defaults). The built-in
+    training set is `BUILTIN`, below."""
 
     scenes: int = 10
     val_scenes: int = 2
@@ -107,6 +106,13 @@ class SyntheticConfig:
 
     def to_json(self) -> str:
         return json.dumps({"format_version": FORMAT_VERSION, **dataclasses.asdict(self)}, sort_keys=True, indent=1) + "\n"
+
+
+# The built-in training set (`ensure_default_dataset`, the trainer's default; about 45 s on 2
+# cores): 100 training and 8 validation rooms of 10 frames, 4 held-out rooms of 20 frames. Many
+# short rooms rather than a few long ones: a network trained on 10 rooms learns those rooms, not
+# depth (BENCHMARKS.md, fifteenth session).
+BUILTIN = SyntheticConfig(scenes=100, val_scenes=8, test_scenes=4, frames=10)
 
 
 def nyu_like_intrinsics(height: int, width: int) -> np.ndarray:
@@ -846,7 +852,8 @@ def _is_complete(root: pathlib.Path, config: SyntheticConfig) -> bool:
 
 def ensure_default_dataset(cache_dir: str | os.PathLike | None = None, *, config: SyntheticConfig | None = None,
                            progress: bool = True) -> pathlib.Path:
-    """Path of the built-in synthetic dataset (SC-Depth layout), rendering it on first use.
+    """Path of the built-in synthetic dataset (SC-Depth layout; `BUILTIN` unless `config` is
+    given), rendering it on first use.
 
     `cache_dir` is the dataset folder itself; default `$BOREJAX_DATA`, else
     `~/.cache/borejax/synthetic-v1`. A folder whose `.complete` marker is missing or records other
@@ -855,7 +862,7 @@ def ensure_default_dataset(cache_dir: str | os.PathLike | None = None, *, config
     so a script calling this must do so under `if __name__ == "__main__":`."""
     import fcntl
 
-    config = config or SyntheticConfig()
+    config = config or BUILTIN
     root = pathlib.Path(cache_dir).expanduser() if cache_dir is not None else default_cache_dir()
     if _is_complete(root, config):
         print(f"borejax: synthetic dataset at {root}", file=sys.stderr)
@@ -884,7 +891,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         "(RGB pngs, cam.txt, poses.txt, depth/, label/, pseudo_depth/), DIR/training/{train,val}.txt and "
         "DIR/testing/{color,depth}/. Reads nothing. The same arguments give byte-identical files.",
         epilog="example: python -m borejax.data.synthetic --output /tmp/synth --scenes 3 --frames 12 "
-        "--height 128 --width 160 --seed 3",
+        "--height 128 --width 160 --seed 3. The trainer's built-in set is --scenes 100 --val-scenes 8 "
+        "--test-scenes 4 --frames 10.",
     )
     d = SyntheticConfig()
     parser.add_argument("--output", required=True, help="dataset folder to create (must not exist unless --overwrite)")
