@@ -5,6 +5,8 @@ Each runnable config imports `base_config()` and overrides what differs.
 
 import ml_collections
 
+from borejax.data import synthetic
+
 
 def base_config() -> ml_collections.ConfigDict:
     c = ml_collections.ConfigDict()
@@ -20,10 +22,10 @@ def base_config() -> ml_collections.ConfigDict:
     c.data.width = 128
     c.data.frame_k = 1
     c.data.num_refs = 2
-    # Sizes of the built-in synthetic dataset (borejax.data.synthetic.SyntheticConfig fields);
-    # a non-default set is cached beside the default one.
-    c.data.synthetic = ml_collections.ConfigDict(dict(
-        scenes=100, val_scenes=8, test_scenes=4, frames=10, test_frames=20, height=128, width=160, seed=0))
+    # Sizes of the synthetic dataset (borejax.data.synthetic.SyntheticConfig fields), the built-in
+    # set's by default; a non-default set is cached beside the built-in one.
+    c.data.synthetic = ml_collections.ConfigDict({k: getattr(synthetic.BUILTIN, k) for k in (
+        "scenes", "val_scenes", "test_scenes", "frames", "test_frames", "height", "width", "seed")})
     c.data.pseudo_dir = "pseudo_depth"
     c.data.augment = True
     c.data.num_workers = 2

@@ -4,10 +4,14 @@ tools/gpu_check.sh prepares the dependency pin it needs."""
 
 import json
 import os
+import pathlib
 import subprocess
 import sys
+import tomllib
 
 import pytest
+from packaging.requirements import Requirement
+from packaging.utils import canonicalize_name
 
 SHOW = "import os, borejax; print(os.environ.get('XLA_FLAGS', '<unset>'))"
 
@@ -140,54 +144,48 @@ def test_restart_with_jemalloc_keeps_temporaries():
     assert name == "jemalloc" and sorted(faults)[len(faults) // 2] < pages // 100, (faults, pages)
 
 
+REPO = pathlib.Path(__file__).resolve().parents[1]
+
+
+def _pyproject_requirements() -> list[Requirement]:
+    """Every requirement pyproject names: the dependencies and each extra's."""
+    project = tomllib.loads((REPO / "pyproject.toml").read_text())["project"]
+    return [Requirement(r) for r in project["dependencies"] + sum(project["optional-dependencies"].values(), [])]
+
+
 def test_gpu_check_script_prepares_the_pinned_ml_collections():
     """tools/gpu_check.sh parses as bash, and the wheel its header tells a session to download is
     the ml_collections version pyproject pins (the device image lacks that package)."""
-    import pathlib
-    import re
-    import tomllib
-
-    repo = pathlib.Path(__file__).resolve().parents[1]
-    script = repo / "tools" / "gpu_check.sh"
+    script = REPO / "tools" / "gpu_check.sh"
     subprocess.run(["bash", "-n", str(script)], check=True)
-    deps = tomllib.loads((repo / "pyproject.toml").read_text())["project"]["dependencies"]
-    pins = {m[1].replace("-", "_").lower(): m[2] for m in (re.fullmatch(r"([A-Za-z0-9_.-]+)==(\S+)", d) for d in deps)}
-    assert f"-d .whl ml_collections=={pins['ml_collections']}" in script.read_text()
+    (pin,) = [r.specifier for r in _pyproject_requirements() if canonicalize_name(r.name) == "ml-collections"]
+    assert f"-d .whl ml_collections{pin}" in script.read_text()
 
 
 def test_lock_file_is_exactly_the_closure_of_pyprojects_pins():
     """requirements-lock.txt pins what pyproject pins (same versions), every requirement of a
     locked package, and nothing that no pin needs (a dropped dependency leaves no stale lines)."""
     import importlib.metadata as md
-    import pathlib
-    import tomllib
 
-    from packaging.requirements import Requirement
-    from packaging.utils import canonicalize_name
-
-    repo = pathlib.Path(__file__).resolve().parents[1]
-    project = tomllib.loads((repo / "pyproject.toml").read_text())["project"]
-    roots = [Requirement(r) for r in project["dependencies"]]
-    roots += [Requirement(r) for extra in project["optional-dependencies"].values() for r in extra]
+    roots = _pyproject_requirements()
     lock = {}
-    for line in (repo / "requirements-lock.txt").read_text().splitlines():
+    for line in (REPO / "requirements-lock.txt").read_text().splitlines():
         name, version = line.split("==")
         lock[canonicalize_name(name)] = version
     for req in roots:
         locked = lock.get(canonicalize_name(req.name))
         assert locked and req.specifier.contains(locked), f"pyproject pins {req}, the lock {locked}"
     # walk (package, extra) pairs: orbax needs etils[epath], which brings packages etils alone does not
-    needed, seen, todo = set(), set(), [(canonicalize_name(r.name), e) for r in roots for e in {"", *r.extras}]
+    seen, todo = set(), [(canonicalize_name(r.name), e) for r in roots for e in {"", *r.extras}]
     while todo:
         name, extra = todo.pop()
         if (name, extra) in seen:
             continue
         seen.add((name, extra))
-        needed.add(name)
         assert name in lock, f"{name} is required but not in requirements-lock.txt"
         assert md.version(name) == lock[name], f"{name}: installed {md.version(name)}, locked {lock[name]}"
         for text in md.requires(name) or []:
             req = Requirement(text)
             if req.marker is None or req.marker.evaluate({"extra": extra}):
                 todo += [(canonicalize_name(req.name), e) for e in {"", *req.extras}]
-    assert set(lock) - needed == set(), "locked but required by nothing that pyproject pins"
+    assert set(lock) - {name for name, _ in seen} == set(), "locked but required by nothing that pyproject pins"

@@ -891,8 +891,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         "(RGB pngs, cam.txt, poses.txt, depth/, label/, pseudo_depth/), DIR/training/{train,val}.txt and "
         "DIR/testing/{color,depth}/. Reads nothing. The same arguments give byte-identical files.",
         epilog="example: python -m borejax.data.synthetic --output /tmp/synth --scenes 3 --frames 12 "
-        "--height 128 --width 160 --seed 3. The trainer's built-in set is --scenes 100 --val-scenes 8 "
-        "--test-scenes 4 --frames 10.",
+        f"--height 128 --width 160 --seed 3. The trainer's built-in set is --scenes {BUILTIN.scenes} "
+        f"--val-scenes {BUILTIN.val_scenes} --test-scenes {BUILTIN.test_scenes} --frames {BUILTIN.frames}.",
     )
     d = SyntheticConfig()
     parser.add_argument("--output", required=True, help="dataset folder to create (must not exist unless --overwrite)")
