@@ -35,6 +35,7 @@ SECTIONS = {
     "learn": "benchlib.learn",
     "hostmem": "benchlib.hostmem",
     "profile": "benchlib.profile",
+    "pose": "benchlib.pose",
 }
 
 
