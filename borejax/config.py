@@ -40,8 +40,11 @@ def base_config() -> ml_collections.ConfigDict:
     c.model.teacher_encoder = "mpvit_tiny_mlp4"
     c.model.num_classes = 7  # segmentation classes of the teacher's labels (synthetic: 7)
     # Optional converted checkpoints (tools/convert_checkpoint.py output directories).
-    c.model.init_depth = ""     # DepthNet (or an ImageNet MPViT encoder) to start stage 1 from
-    c.model.init_pose = ""      # PoseNet (e.g. torchvision ResNet18) to start stage 1 from
+    # A whole network, or an encoder alone (the decoder then starts from random weights): an
+    # ImageNet MPViT (--model mpvit_tiny) for init_depth, torchvision's ResNet18 (--model
+    # posenet_encoder) for init_pose, as the paper starts.
+    c.model.init_depth = ""     # DepthNet or MPViT encoder to start stage 1 from
+    c.model.init_pose = ""      # PoseNet or ResNet18 encoder to start stage 1 from
     c.model.teacher_checkpoint = ""  # a trained teacher SegNet: skips the teacher stage
 
     c.batch_size = 4

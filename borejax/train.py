@@ -43,6 +43,7 @@ from tqdm import tqdm
 from borejax import checkpoint as bj_checkpoint
 from borejax import hostmem, losses, metrics, steps
 from borejax.models import DepthNet, PoseNet, SegNet, init_variables
+from borejax.models.mpvit import ENCODER_CONFIGS
 
 PyTree = Any
 REPO_ROOT = pathlib.Path(__file__).resolve().parents[1]
@@ -163,24 +164,40 @@ def init_depth_pose(config, seed: int, height: int, width: int):
     dv = init_variables(depth_net, seed, x, train=False)
     pv = init_variables(pose_net, seed + 1, x, x, train=False)
     if config.model.init_depth:
-        dv = _load_matching(config.model.init_depth, dv, "depthnet")
+        dv = _load_init(config.model.init_depth, dv, "depthnet", DEPTH_ENCODER_MODELS)
     if config.model.init_pose:
-        pv = _load_matching(config.model.init_pose, pv, "posenet")
+        pv = _load_init(config.model.init_pose, pv, "posenet", ("posenet_encoder",))
     params = {"depth": dv["params"], "pose": pv["params"]}
     stats = {"depth": dv.get("batch_stats", {}), "pose": pv.get("batch_stats", {})}
     return depth_net, pose_net, params, stats
 
 
-def _load_matching(path: str, fresh: PyTree, what: str) -> PyTree:
-    """Loads converted weights and checks they fit the freshly initialised tree."""
+# Converted encoder-only checkpoints (tools/convert_checkpoint.py --model NAME) that can start a
+# network's "encoder" sub-tree: an MPViT (ImageNet or MMSegmentation) for DepthNet, torchvision's
+# ResNet18 for PoseNet.
+DEPTH_ENCODER_MODELS = (*sorted(ENCODER_CONFIGS), "segnet_encoder")
+
+
+def _load_init(path: str, fresh: PyTree, what: str, encoder_models: tuple[str, ...]) -> PyTree:
+    """Converted weights to start `what` from: the whole network, or its encoder alone (the
+    paper's start from ImageNet), which replaces the fresh encoder and keeps the fresh decoder."""
     loaded, meta = bj_checkpoint.load_variables(path)
-    want = jax.tree_util.tree_structure(fresh)
-    if jax.tree_util.tree_structure(loaded) != want:
+    if meta.get("model") not in encoder_models:
+        return _check_matching(path, loaded, meta, fresh, what, f"--model {what}")
+    encoder = {k: v["encoder"] for k, v in fresh.items()}
+    encoder = _check_matching(path, loaded, meta, encoder, f"{what} encoder", f"--model {meta['model']}")
+    return {k: {**v, "encoder": encoder[k]} for k, v in fresh.items()}
+
+
+def _check_matching(path: str, loaded: PyTree, meta: dict, fresh: PyTree, what: str, convert_hint: str) -> PyTree:
+    """`loaded` as jax arrays, once it has the tree and shapes of `fresh`."""
+    if jax.tree_util.tree_structure(loaded) != jax.tree_util.tree_structure(fresh):
         raise TrainingError(f"{path}: variables do not match a {what} of this config "
-                            f"(metadata {meta}); convert with tools/convert_checkpoint.py --model {what}")
+                            f"(metadata {meta}); convert with tools/convert_checkpoint.py {convert_hint}")
     for a, b in zip(jax.tree_util.tree_leaves(loaded), jax.tree_util.tree_leaves(fresh)):
         if np.shape(a) != np.shape(b):
-            raise TrainingError(f"{path}: a {what} array has shape {np.shape(a)}, expected {np.shape(b)}")
+            raise TrainingError(f"{path}: a {what} array has shape {np.shape(a)}, expected {np.shape(b)} "
+                                f"(metadata {meta})")
     return jax.tree_util.tree_map(jnp.asarray, loaded)
 
 
@@ -547,10 +564,9 @@ def _stage2_start(config, workdir: pathlib.Path):
     best = workdir / "stage1" / "best"
     if not (best / "depthnet").exists():
         if config.model.init_depth and config.model.init_pose:
-            d, _ = bj_checkpoint.load_variables(config.model.init_depth)
-            p, _ = bj_checkpoint.load_variables(config.model.init_pose)
-            return ({"depth": d["params"], "pose": p["params"]},
-                    {"depth": d.get("batch_stats", {}), "pose": p.get("batch_stats", {})})
+            # the same loading (and checks) as stage 1's start, encoder-only checkpoints included
+            _, _, params, stats = init_depth_pose(config, config.seed + 10, config.data.height, config.data.width)
+            return params, stats
         raise TrainingError(f"stage2 starts from the best stage-1 weights, but {best} does not exist: run "
                             f"--config.stage=stage1 first (same workdir) or set model.init_depth/init_pose")
     return _load_best_depth_pose(workdir / "stage1")

@@ -41,3 +41,16 @@ def test_checkpoint_is_required_and_named(tmp_path):
     args.checkpoint = str(tmp_path)
     with pytest.raises(SystemExit, match=str(tmp_path)):
         pose.run(args)
+
+
+def test_chunks_cover_every_row_once_with_one_shape():
+    shapes = set()
+
+    def fn(a, b):
+        shapes.add(a.shape)
+        return a + 10 * b
+
+    a, b = np.arange(19.0)[:, None], np.ones((19, 1))
+    out = pose._in_chunks(fn, a, b, size=8)
+    np.testing.assert_array_equal(out, a + 10)
+    assert shapes == {(8, 1)}

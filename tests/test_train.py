@@ -369,3 +369,51 @@ def test_two_processes_with_jax_distributed_agree(shared, worker_script, four_de
     squares = [np.mean(np.square(case[k].astype(np.float64))) for k in keys]
     expected = means + squares + [0.5 + sum(means)] * 3
     np.testing.assert_allclose(np.asarray(outs[0]["reduce"]), expected, rtol=2e-6)
+
+
+def test_stage1_starts_from_encoder_only_checkpoints(tmp_path):
+    """An MPViT encoder alone (an ImageNet conversion) and a ResNet18 encoder alone (torchvision's)
+    start DepthNet's and PoseNet's encoders; the decoders keep their fresh initialisation."""
+    import jax
+    import jax.numpy as jnp
+
+    from borejax import checkpoint, train
+    from borejax.models import MPViT, encoder_config, init_variables
+    from borejax.models.posenet import ResnetEncoder
+    from tests.train_step_case import _Cfg
+
+    mpvit = init_variables(MPViT(encoder_config("mpvit_micro")), 5, jax.ShapeDtypeStruct((1, 64, 64, 3), jnp.float32),
+                           train=False)
+    resnet = init_variables(ResnetEncoder(), 6, jax.ShapeDtypeStruct((1, 64, 64, 6), jnp.float32), train=False)
+    enc_dir = checkpoint.save_variables(tmp_path / "mpvit", mpvit, {"model": "mpvit_micro", "encoder": "mpvit_micro"})
+    pose_dir = checkpoint.save_variables(tmp_path / "resnet", resnet, {"model": "posenet_encoder"})
+
+    class Model(_Cfg.model):
+        init_depth, init_pose = str(enc_dir), str(pose_dir)
+
+    class Cfg(_Cfg):
+        model = Model
+
+    _, _, fresh_params, fresh_stats = train.init_depth_pose(_Cfg, 0, 64, 64)
+    _, _, params, stats = train.init_depth_pose(Cfg, 0, 64, 64)
+    leaves = jax.tree_util.tree_leaves
+    for got, want in ((params["depth"]["encoder"], mpvit["params"]), (stats["depth"]["encoder"], mpvit["batch_stats"]),
+                      (params["pose"]["encoder"], resnet["params"]), (stats["pose"]["encoder"], resnet["batch_stats"]),
+                      (params["depth"]["decoder"], fresh_params["depth"]["decoder"]),
+                      (params["pose"]["decoder"], fresh_params["pose"]["decoder"])):
+        assert jax.tree_util.tree_structure(got) == jax.tree_util.tree_structure(want)
+        for a, b in zip(leaves(got), leaves(want)):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    # the loaded encoder differs from the fresh one: the test can tell them apart
+    for loaded, fresh in ((params["depth"]["encoder"], fresh_params["depth"]["encoder"]),
+                          (params["pose"]["encoder"], fresh_params["pose"]["encoder"])):
+        assert any(not np.array_equal(a, b) for a, b in zip(leaves(loaded), leaves(fresh)))
+
+    # an encoder of another size is refused with the folder's name
+    bad = jax.tree_util.tree_map(lambda x: x, mpvit)
+    first = sorted(bad["params"])[0]
+    bad["params"][first] = jax.tree_util.tree_map(lambda x: np.zeros((1,) + np.shape(x)), bad["params"][first])
+    bad_dir = checkpoint.save_variables(tmp_path / "bad", bad, {"model": "mpvit_micro", "encoder": "mpvit_micro"})
+    Model.init_depth = str(bad_dir)
+    with pytest.raises(train.TrainingError, match=str(bad_dir)):
+        train.init_depth_pose(Cfg, 0, 64, 64)

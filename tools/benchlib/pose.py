@@ -17,6 +17,7 @@ import argparse
 
 import numpy as np
 
+CHUNK = 8  # frames per network call
 DESCRIPTION = "PoseNet against the true relative poses (poses.txt) of consecutive frames, per scene"
 COLUMNS = [
     ("scene", "scene"),
@@ -76,6 +77,20 @@ def _summary(name: str, err: dict, scale_cv: float | None) -> dict:
     }
 
 
+def _in_chunks(fn, *arrays: np.ndarray, size: int = CHUNK) -> np.ndarray:
+    """`fn` over the leading axis in chunks of `size` (the last one padded): one compile per
+    network, and memory that does not grow with the length of a scene."""
+    n = len(arrays[0])
+    out = []
+    for start in range(0, n, size):
+        part = [a[start:start + size] for a in arrays]
+        pad = size - len(part[0])
+        if pad:
+            part = [np.concatenate([p, np.repeat(p[-1:], pad, axis=0)]) for p in part]
+        out.append(np.asarray(fn(*part))[:size - pad])
+    return np.concatenate(out)
+
+
 def _checkpoint_dirs(path) -> tuple:
     import pathlib
 
@@ -91,20 +106,22 @@ def run(args: argparse.Namespace) -> dict:
     import pathlib
 
     import jax
-    import jax.numpy as jnp
 
     from borejax.checkpoint import load_variables
     from borejax.data import folders, transforms
     from borejax.data import io as dio
     from borejax.data.synthetic import ensure_default_dataset, pose_vector, relative_pose
-    from borejax.infer import load_depthnet
+    from borejax.infer import UserError, load_depthnet
     from borejax.models import PoseNet, normalize_image
 
     if not args.checkpoint:
         raise SystemExit("bench pose: --checkpoint WORKDIR is required")
     depth_dir, pose_dir = _checkpoint_dirs(args.checkpoint)
-    depth_net, depth_vars, meta = load_depthnet(depth_dir)
-    pose_vars, pose_meta = load_variables(pose_dir)
+    try:
+        depth_net, depth_vars, meta = load_depthnet(depth_dir)
+        pose_vars, pose_meta = load_variables(pose_dir)
+    except (UserError, FileNotFoundError, ValueError) as exc:
+        raise SystemExit(f"bench pose: {exc}") from None
     if pose_meta.get("model") != "posenet":
         raise SystemExit(f"bench pose: {pose_dir} holds a {pose_meta.get('model')!r} model, expected 'posenet'")
     height, width = int(meta.get("height", 96)), int(meta.get("width", 128))
@@ -116,8 +133,10 @@ def run(args: argparse.Namespace) -> dict:
     if args.quick:
         scenes = scenes[:1]
     pose_net = PoseNet()
-    pose_fn = jax.jit(lambda a, b: pose_net.apply(pose_vars, normalize_image(a), normalize_image(b), train=False))
-    depth_fn = jax.jit(lambda x: depth_net.apply(depth_vars, normalize_image(x), train=False))
+    pose_jit = jax.jit(lambda a, b: pose_net.apply(pose_vars, normalize_image(a), normalize_image(b), train=False))
+    depth_jit = jax.jit(lambda x: depth_net.apply(depth_vars, normalize_image(x), train=False))
+    pose_fn = lambda a, b: _in_chunks(pose_jit, a, b)  # noqa: E731
+    depth_fn = lambda x: _in_chunks(depth_jit, x)  # noqa: E731
 
     rows, parts = [], []
     for name in scenes:
@@ -135,10 +154,10 @@ def run(args: argparse.Namespace) -> dict:
         imgs = np.stack([transforms.resize(dio.read_image(f), height, width) for f in scene.frames]).astype(np.float32) / 255.0
         gt = np.stack([transforms.resize(dio.read_depth(f, folders.NYU_PNG_SCALE), height, width, nearest=True)
                        for f in scene.depth])
-        pred_depth = np.asarray(depth_fn(jnp.asarray(imgs)))[..., 0]
+        pred_depth = depth_fn(imgs)[..., 0]
         valid = gt > 0
         ratio = np.array([np.median(g[v]) / np.median(p[v]) for g, p, v in zip(gt, pred_depth, valid)])
-        pred = np.asarray(pose_fn(jnp.asarray(imgs[:-1]), jnp.asarray(imgs[1:])))
+        pred = pose_fn(imgs[:-1], imgs[1:])
         true = np.stack([pose_vector(relative_pose(c2w[i], c2w[i + 1])) for i in range(len(c2w) - 1)])
         err = pose_errors(true, pred, ratio[:-1])
         parts.append(err)
