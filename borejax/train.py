@@ -393,7 +393,8 @@ def run_stage(stage: str, config, workdir: pathlib.Path, root: pathlib.Path, mes
     else:
         depth_net, pose_net, params, stats = init_depth_pose(config, config.seed + 10, height, width)
         if stage == "stage2":
-            params, stats = init["depth_pose_params"], init["depth_pose_stats"]
+            if init["depth_pose"] is not None:  # None: start from model.init_depth/init_pose, loaded above
+                params, stats = init["depth_pose"]
             teacher_vars = init["teacher_vars"]
         state = steps.TrainState.create(params, stats, tx)
         teacher = SegNet(num_classes=config.model.num_classes, encoder=config.model.teacher_encoder) \
@@ -543,7 +544,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
         init: dict = {}
         for s in stages:
             if s == "stage2" and not (workdir / s / "done.json").exists():
-                init["depth_pose_params"], init["depth_pose_stats"] = _stage2_start(config, workdir)
+                init["depth_pose"] = _stage2_start(config, workdir)
                 init["teacher_vars"] = _teacher_vars(config, workdir)
             results[s] = run_stage(s, config, workdir, root, mesh, logger, init)
     finally:
@@ -561,12 +562,12 @@ def exported_stage(results: dict) -> str | None:
 
 
 def _stage2_start(config, workdir: pathlib.Path):
+    """Stage 2's starting (params, stats): the best stage-1 weights, or None when there are none
+    and model.init_depth/init_pose are set (run_stage's init_depth_pose has loaded those)."""
     best = workdir / "stage1" / "best"
     if not (best / "depthnet").exists():
         if config.model.init_depth and config.model.init_pose:
-            # the same loading (and checks) as stage 1's start, encoder-only checkpoints included
-            _, _, params, stats = init_depth_pose(config, config.seed + 10, config.data.height, config.data.width)
-            return params, stats
+            return None
         raise TrainingError(f"stage2 starts from the best stage-1 weights, but {best} does not exist: run "
                             f"--config.stage=stage1 first (same workdir) or set model.init_depth/init_pose")
     return _load_best_depth_pose(workdir / "stage1")
