@@ -29,6 +29,10 @@ def base_config() -> ml_collections.ConfigDict:
     c.data.pseudo_dir = "pseudo_depth"
     c.data.augment = True
     c.data.num_workers = 2
+    # How the best epoch is chosen: "depth", validation AbsRel against the validation scenes'
+    # GT depth; "photo", the photometric loss on the validation scenes' frames (SC-Depth's
+    # choice for data without GT depth, e.g. your own video).
+    c.data.val_mode = "depth"
     # Validation protocol for borejax.metrics.depth_errors: "nyu", "kitti" or "synthetic".
     c.data.val_protocol = "synthetic"
     c.data.val_max_batches = 0  # 0 = every validation image
@@ -45,7 +49,9 @@ def base_config() -> ml_collections.ConfigDict:
     # posenet_encoder) for init_pose, as the paper starts.
     c.model.init_depth = ""     # DepthNet or MPViT encoder to start stage 1 from
     c.model.init_pose = ""      # PoseNet or ResNet18 encoder to start stage 1 from
-    c.model.teacher_checkpoint = ""  # a trained teacher SegNet: skips the teacher stage
+    # A trained teacher, which skips the teacher stage: a SegNet (a teacher stage's best) or its
+    # encoder alone (tools/convert_checkpoint.py --model segnet_encoder).
+    c.model.teacher_checkpoint = ""
 
     c.batch_size = 4
 

@@ -119,6 +119,27 @@ def make_depth_step(depth_net: DepthNet, pose_net: PoseNet, weights: losses.Loss
     return step
 
 
+def make_photo_eval(depth_net: DepthNet, pose_net: PoseNet, weights: losses.LossWeights) -> Callable:
+    """Validation without GT depth (SC-Depth's photometric validation): both networks in eval mode
+    on an unaugmented sample; returns (L_view of the batch, target depth).
+
+    fn(params, batch_stats, batch) with the `TrainState` trees and a training batch (no pseudo
+    depth needed).
+    """
+
+    def fn(params: PyTree, batch_stats: PyTree, batch: dict):
+        tgt_depth, ref_depths, poses, poses_inv, _, _ = depth_pose_forward(
+            depth_net, pose_net, params, batch_stats, batch, train=False)
+        photo, _, _ = losses.photo_and_geometry_loss(
+            batch["tgt_img"], [batch["ref_imgs"][:, i] for i in range(batch["ref_imgs"].shape[1])],
+            tgt_depth, ref_depths, poses, poses_inv, batch["K"],
+            use_ssim=weights.use_ssim, auto_mask=weights.auto_mask, dynamic_weight=weights.dynamic_weight,
+            min_optimize=weights.min_optimize, min_pixels=weights.min_valid_pixels, sampling=weights.sampling)
+        return photo, tgt_depth
+
+    return fn
+
+
 def segmentation_loss(logits: jax.Array, labels: jax.Array) -> tuple[jax.Array, jax.Array]:
     """Mean cross-entropy over labelled pixels and pixel accuracy; IGNORE_LABEL is skipped."""
     valid = labels != IGNORE_LABEL

@@ -10,7 +10,8 @@ Examples::
 
 Reads the dataset named by the config (the built-in synthetic one is generated on first use);
 writes into the workdir: `<stage>/checkpoints` (orbax, latest, for exact resume),
-`<stage>/best` (best-by-validation-AbsRel weights, `borejax.checkpoint` format),
+`<stage>/best` (best-by-validation-AbsRel weights, or by the validation photometric loss with
+`--config.data.val_mode=photo` for data without GT depth; `borejax.checkpoint` format),
 `export/depthnet` and `export/posenet` (the final best weights, for infer / evaluate / export),
 `metrics.jsonl`, TensorBoard events under `tb/`, and `curves.png`. Running again with the same
 workdir resumes where it stopped, with the same next batch; a finished run exits at once.
@@ -23,6 +24,7 @@ if __name__ == "__main__":  # first, before JAX loads: the loader and glibc read
 
     hostmem.restart_for_xla_memory()
 
+import functools
 import json
 import math
 import os
@@ -42,7 +44,7 @@ from tqdm import tqdm
 
 from borejax import checkpoint as bj_checkpoint
 from borejax import hostmem, losses, metrics, steps
-from borejax.models import DepthNet, PoseNet, SegNet, init_variables
+from borejax.models import MPViT, DepthNet, PoseNet, SegNet, encoder_config, init_variables
 from borejax.models.mpvit import ENCODER_CONFIGS
 
 PyTree = Any
@@ -258,30 +260,33 @@ STAGE_COLORS = {"teacher": "tab:blue", "stage1": "tab:orange", "stage2": "tab:gr
 
 
 def curves_figure(records: list[dict]):
-    """The learning-curves figure of `metrics.jsonl` records: train loss and validation AbsRel."""
+    """The learning-curves figure of `metrics.jsonl` records: train loss and validation AbsRel
+    (or, with photometric validation, the validation photometric loss)."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    key = "abs_rel" if any("abs_rel" in r for r in records if r["kind"] == "val") else "photo"
     # Stage 2 continues stage 1: draw it after stage 1's last step.
     stage1_steps = [r["step"] for r in records if r["stage"] == "stage1"]
     offset = {"teacher": 0, "stage1": 0, "stage2": (max(stage1_steps) + 1) if stage1_steps else 0}
     for stage in STAGES:
         tr = [r for r in records if r["stage"] == stage and r["kind"] == "train"]
-        va = [r for r in records if r["stage"] == stage and r["kind"] == "val" and "abs_rel" in r]
+        va = [r for r in records if r["stage"] == stage and r["kind"] == "val" and key in r]
         color = STAGE_COLORS[stage]
         if tr:
             axes[0].plot([r["step"] + offset[stage] for r in tr], [r["loss"] for r in tr], color=color, label=stage)
         if va:
-            axes[1].plot([r["step"] + offset[stage] for r in va], [r["abs_rel"] for r in va], "o-", color=color,
+            axes[1].plot([r["step"] + offset[stage] for r in va], [r[key] for r in va], "o-", color=color,
                          label=stage)
         for kind, ls, label in (("val_untrained", "--", "untrained"), ("val_constant", ":", "constant prediction")):
             ref = [r for r in records if r["stage"] == stage and r["kind"] == kind]
-            if ref:
-                axes[1].axhline(ref[-1]["abs_rel"], color="gray", ls=ls, label=label)
+            if ref and key in ref[-1]:
+                axes[1].axhline(ref[-1][key], color="gray", ls=ls, label=label)
     axes[0].set(title="training loss", xlabel="step (stage 2 after stage 1)", yscale="log")
-    axes[1].set(title="validation AbsRel (median-scaled)", xlabel="step (stage 2 after stage 1)")
+    title = "validation AbsRel (median-scaled)" if key == "abs_rel" else "validation photometric loss"
+    axes[1].set(title=title, xlabel="step (stage 2 after stage 1)")
     for ax in axes:
         ax.grid(alpha=0.3)
         if ax.lines:
@@ -336,8 +341,86 @@ def validate(depth_net: DepthNet, variables: PyTree, root: pathlib.Path, config,
     return values, shown[: config.data.num_val_images, ..., 0]
 
 
+# What each data.val_mode selects the best epoch by (lower is better in both).
+VAL_METRICS = {"depth": "abs_rel", "photo": "photo"}
+METRIC_NAMES = {"abs_rel": "AbsRel", "photo": "photometric loss"}
+
+
+def validate_photo(eval_fn, variables: PyTree, root: pathlib.Path, config) -> tuple[dict, np.ndarray]:
+    """SC-Depth's photometric validation, for data without GT depth: the mean L_view of both
+    networks (eval mode) over the validation scenes' frame windows, unaugmented, in file order.
+    `eval_fn` is the jitted `steps.make_photo_eval` function; `variables` holds host copies of
+    {"params", "batch_stats"} of both networks. Only whole batches are scored (one compile)."""
+    from borejax.data import pipeline
+
+    loader = pipeline.TrainLoader(root, split="val", height=config.data.height, width=config.data.width,
+                                  batch_size=1, seed=config.seed, frame_k=config.data.frame_k,
+                                  num_refs=config.data.num_refs, pseudo_dir=None, augment=False, num_workers=0)
+    b = min(config.data.val_batch_size, loader.num_samples)
+    n_batches = loader.num_samples // b
+    if config.data.val_max_batches:
+        n_batches = min(n_batches, config.data.val_max_batches)
+    total, shown = 0.0, None
+    for i in range(n_batches):
+        samples = [loader.load_sample(j, None) for j in range(i * b, (i + 1) * b)]
+        batch = {k: np.stack([x[k] for x in samples]) for k in samples[0]}
+        photo, depth = eval_fn(variables["params"], variables["batch_stats"], batch)
+        total += float(photo)
+        if shown is None:
+            shown = np.asarray(depth)[: config.data.num_val_images, ..., 0]
+    return {"photo": total / n_batches, "num_images": float(n_batches * b)}, shown
+
+
+@functools.lru_cache(maxsize=4)
+def _photo_eval_fn(depth_net: DepthNet, pose_net: PoseNet, weights: losses.LossWeights):
+    # One jitted function for both depth stages: stage 2 reuses stage 1's compiled program.
+    return jax.jit(steps.make_photo_eval(depth_net, pose_net, weights))
+
+
+def make_validator(config, root: pathlib.Path, depth_net: DepthNet, pose_net: PoseNet):
+    """validator(state, baseline=False) -> (values, shown depth) for config.data.val_mode: depth
+    metrics against the validation GT ("depth") or the photometric loss ("photo")."""
+    if config.data.val_mode == "photo":
+        eval_fn = _photo_eval_fn(depth_net, pose_net, loss_weights(config, "stage1"))
+
+        def validator(state, baseline: bool = False):
+            del baseline  # a constant prediction needs GT depth
+            variables = to_host({"params": state.params, "batch_stats": state.batch_stats})
+            return validate_photo(eval_fn, variables, root, config)
+    else:
+        def validator(state, baseline: bool = False):
+            variables = to_host({"params": state.params["depth"], "batch_stats": state.batch_stats["depth"]})
+            return validate(depth_net, variables, root, config, baseline=baseline)
+    return validator
+
+
+def check_dataset(config, root: pathlib.Path, stages: tuple[str, ...], workdir: pathlib.Path) -> None:
+    """Before anything trains: the folders the run's stages need, with what to do without them
+    (data from a video has neither segmentation labels nor GT depth)."""
+    from borejax.data import folders
+
+    if "teacher" in stages and not (workdir / "teacher" / "done.json").exists():
+        for name in folders.read_scene_list(root, "train"):
+            if not (root / "training" / name / folders.LABEL_DIR).is_dir():
+                raise TrainingError(
+                    f"{root / 'training' / name / folders.LABEL_DIR}: no segmentation labels, which the teacher "
+                    f"stage trains on. Without labels, give a trained teacher "
+                    f"(--config.model.teacher_checkpoint=DIR, e.g. the official MPViT-tiny UperNet converted "
+                    f"with tools/convert_checkpoint.py --model segnet_encoder) or train stage 1 only "
+                    f"(--config.stage=stage1, no L_sem)")
+    if config.data.val_mode == "depth" and any(s != "teacher" for s in stages):
+        for name in folders.read_scene_list(root, "val"):
+            if not (root / "training" / name / folders.DEPTH_DIR).is_dir():
+                raise TrainingError(
+                    f"{root / 'training' / name / folders.DEPTH_DIR}: no GT depth for validation "
+                    f"(data.val_mode='depth'). Without GT depth, select the best epoch by the photometric "
+                    f"loss on the validation scenes: --config.data.val_mode=photo")
+
+
 def format_row(stage: str, epoch: int, values: dict) -> str:
     keys = ["abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3", "dbe_acc", "dbe_comp"]
+    if "abs_rel" not in values:  # photometric validation
+        keys = ["photo"]
     head = " ".join(f"{k:>9}" for k in keys)
     vals = " ".join(f"{values[k]:9.4f}" if k in values else f"{'-':>9}" for k in keys)
     return f"[{stage} epoch {epoch}] validation\n  {head}\n  {vals}"
@@ -402,13 +485,15 @@ def run_stage(stage: str, config, workdir: pathlib.Path, root: pathlib.Path, mes
         step_fn = steps.make_depth_step(depth_net, pose_net, loss_weights(config, stage), teacher)
 
     sharded = ShardedStep(step_fn, mesh)
+    metric = VAL_METRICS[config.data.val_mode]
+    validator = make_validator(config, root, depth_net, pose_net) if depth_net is not None else None
     # Synchronous saves: the loop waits for each one anyway, so a checkpoint is complete on disk
     # before the next step runs. With asynchronous ones orbax counted that wait as "waiting for
     # previous save" and logged a warning into the progress bar at the next save.
     mngr = ocp.CheckpointManager(
         (stage_dir / "checkpoints").resolve(),
         options=ocp.CheckpointManagerOptions(max_to_keep=1, create=True, enable_async_checkpointing=False))
-    meta = {"epoch": 0, "best_metric": None, "best_epoch": None}
+    meta = {"epoch": 0, "best_metric": None, "best_epoch": None, "metric": metric}
     start = 0
     if mngr.latest_step() is not None:
         start = mngr.latest_step()
@@ -418,6 +503,11 @@ def run_stage(stage: str, config, workdir: pathlib.Path, root: pathlib.Path, mes
                                  ("step", "params", "batch_stats", "opt_state")})
         state = state.replace(opt_state=with_learning_rate(state.opt_state, scfg.lr))
         meta = dict(restored.meta)
+        if meta.get("metric", "abs_rel") != metric:  # its best so far is another quantity
+            modes = {v: k for k, v in VAL_METRICS.items()}
+            raise TrainingError(f"[{stage}] {stage_dir / 'checkpoints'} was validated with data.val_mode="
+                                f"{modes.get(meta.get('metric', 'abs_rel'))!r}: resume with that "
+                                f"--config.data.val_mode, or start a new workdir")
         print(f"[{stage}] resumed from step {start} of {total_steps} ({stage_dir / 'checkpoints'})", flush=True)
     state = sharded.put_replicated(state)
     if teacher_vars is not None:
@@ -431,15 +521,14 @@ def run_stage(stage: str, config, workdir: pathlib.Path, root: pathlib.Path, mes
     if stage == "stage1" and start == 0 and pid == 0:
         # The references that "it learns" is measured against: the untrained network, and a
         # constant prediction (the GT median everywhere, after median scaling).
-        val, _ = validate(depth_net, to_host({"params": state.params["depth"],
-                                            "batch_stats": state.batch_stats["depth"]}), root, config,
-                          baseline=True)
-        const = val.pop("constant")
+        val, _ = validator(state, baseline=True)
+        const = val.pop("constant", None)  # photometric validation has none
         logger.scalars(stage, 0, val, kind="val_untrained")
-        logger.scalars(stage, 0, const, kind="val_constant")
         meta["untrained_val"], meta["constant_val"] = val, const
         print(format_row(stage, 0, val).replace("validation", "validation (untrained)"), flush=True)
-        print(format_row(stage, 0, const).replace("validation", "validation (constant prediction)"), flush=True)
+        if const is not None:
+            logger.scalars(stage, 0, const, kind="val_constant")
+            print(format_row(stage, 0, const).replace("validation", "validation (constant prediction)"), flush=True)
 
     bar = tqdm(total=total_steps, initial=start, desc=stage, disable=pid != 0, dynamic_ncols=True,
                file=sys.stdout)
@@ -463,13 +552,12 @@ def run_stage(stage: str, config, workdir: pathlib.Path, root: pathlib.Path, mes
                 meta["epoch"] = (step + 1) // steps_per_epoch
                 if depth_net is not None and pid == 0:
                     # Validation runs on process 0 from host copies, outside the sharded mesh.
-                    variables = to_host({"params": state.params["depth"], "batch_stats": state.batch_stats["depth"]})
-                    val, shown = validate(depth_net, variables, root, config)
+                    val, shown = validator(state)
                     logger.scalars(stage, step, val, kind="val")
                     logger.images(stage, step, shown)
                     tqdm.write(format_row(stage, meta["epoch"], val), file=sys.stdout)
-                    if meta["best_metric"] is None or val["abs_rel"] < meta["best_metric"]:
-                        meta["best_metric"], meta["best_epoch"] = float(val["abs_rel"]), meta["epoch"]
+                    if meta["best_metric"] is None or val[metric] < meta["best_metric"]:
+                        meta["best_metric"], meta["best_epoch"] = float(val[metric]), meta["epoch"]
                         meta["best_val"] = val
                         _save_best(stage_dir, state, config, stage)
             if epoch_end or (step + 1) % config.checkpoint_every == 0:
@@ -482,6 +570,7 @@ def run_stage(stage: str, config, workdir: pathlib.Path, root: pathlib.Path, mes
         _save_best(stage_dir, state, config, stage)
     elapsed = time.time() - t0
     summary = {"stage": stage, "steps": total_steps, "best_metric": meta["best_metric"],
+               "best_metric_name": metric if stage != "teacher" else None,
                "best_epoch": meta["best_epoch"], "best_val": meta.get("best_val"),
                "untrained_val": meta.get("untrained_val"), "constant_val": meta.get("constant_val"),
                "seconds_this_run": elapsed, "compiles": sharded.cache_size()}
@@ -532,10 +621,19 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
     for s in stages:
         if s not in STAGES:
             raise TrainingError(f"--config.stage={config.stage!r}: expected 'all' or one of {STAGES}")
+    if config.data.val_mode not in VAL_METRICS:
+        raise TrainingError(f"--config.data.val_mode={config.data.val_mode!r}: expected one of {sorted(VAL_METRICS)}")
+    if config.stage == "all" and config.model.teacher_checkpoint:
+        stages = tuple(s for s in stages if s != "teacher")  # the given teacher replaces that stage
     if jax.process_index() == 0:
         (workdir / "config.json").write_text(config.to_json_best_effort(indent=2))
     root = dataset_root(config)
     print(f"dataset: {root}", flush=True)
+    check_dataset(config, root, stages, workdir)
+    given_teacher = None
+    if config.model.teacher_checkpoint and "stage2" in stages:
+        given_teacher = _teacher_vars(config, workdir)  # a wrong one fails here, not after stage 1
+        print(f"teacher: not trained; stage 2 uses {config.model.teacher_checkpoint}", flush=True)
     print(f"malloc: {hostmem.allocator()} (borejax/hostmem.py)", flush=True)
     mesh = make_mesh()
     logger = Logger(workdir)
@@ -545,7 +643,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
         for s in stages:
             if s == "stage2" and not (workdir / s / "done.json").exists():
                 init["depth_pose"] = _stage2_start(config, workdir)
-                init["teacher_vars"] = _teacher_vars(config, workdir)
+                init["teacher_vars"] = given_teacher if given_teacher is not None else _teacher_vars(config, workdir)
             results[s] = run_stage(s, config, workdir, root, mesh, logger, init)
     finally:
         logger.close()
@@ -574,12 +672,33 @@ def _stage2_start(config, workdir: pathlib.Path):
 
 
 def _teacher_vars(config, workdir: pathlib.Path) -> PyTree:
+    """The frozen teacher's encoder variables, {"params": {"encoder": ...}, "batch_stats": ...}:
+    from a trained SegNet (the teacher stage's, or model.teacher_checkpoint) or from an encoder
+    alone (tools/convert_checkpoint.py --model segnet_encoder); stage 2 only runs SegNet.encode."""
     path = config.model.teacher_checkpoint or (workdir / "teacher" / "best")
     if not pathlib.Path(path).exists():
         raise TrainingError(f"stage2 needs the semantic teacher, but {path} does not exist: run "
                             f"--config.stage=teacher first or set model.teacher_checkpoint")
-    v, _ = bj_checkpoint.load_variables(path)
-    return v
+    try:
+        loaded, meta = bj_checkpoint.load_variables(path)
+    except (FileNotFoundError, ValueError) as exc:
+        raise TrainingError(f"model.teacher_checkpoint {path}: {exc}") from None
+    encoder_name = config.model.teacher_encoder
+    fresh = jax.eval_shape(lambda: MPViT(encoder_config(encoder_name)).init(
+        jax.random.PRNGKey(0), jnp.zeros((1, 64, 64, 3)), train=False))
+    if meta.get("model") in DEPTH_ENCODER_MODELS:
+        encoder = loaded
+    elif meta.get("model") == "segnet":
+        encoder = {k: v["encoder"] for k, v in loaded.items() if isinstance(v, dict) and "encoder" in v}
+    else:
+        raise TrainingError(f"{path}: holds a {meta.get('model')!r} model, expected a teacher: 'segnet' (the "
+                            f"teacher stage's) or an encoder ('segnet_encoder', tools/convert_checkpoint.py)")
+    if meta.get("encoder") and meta["encoder"] != encoder_name:
+        raise TrainingError(f"{path}: a {meta['encoder']} teacher, but model.teacher_encoder is {encoder_name!r}: "
+                            f"set --config.model.teacher_encoder={meta['encoder']}")
+    encoder = _check_matching(str(path), encoder, meta, fresh, f"{encoder_name} teacher encoder",
+                              "--model segnet_encoder")
+    return {k: {"encoder": v} for k, v in encoder.items()}
 
 
 def _export_final(best: pathlib.Path, export: pathlib.Path) -> None:
@@ -697,8 +816,8 @@ def main(argv=None) -> int:
 
 
 def summary_lines(results: dict, workdir: pathlib.Path) -> list[str]:
-    """The end-of-run summary: each stage's best validation AbsRel, and which weights export/
-    holds. Stage 2 can end worse than the stage-1 weights it started from (its one short epoch
+    """The end-of-run summary: each stage's best validation AbsRel (or photometric loss), and
+    which weights export/ holds. Stage 2 can end worse than the stage-1 weights it started from (its one short epoch
     on the synthetic default); the export still holds stage 2's best, as the paper's final
     model is, so the summary says where the better stage-1 weights are."""
     lines = []
@@ -706,13 +825,13 @@ def summary_lines(results: dict, workdir: pathlib.Path) -> list[str]:
         if stage == "teacher":
             lines.append(f"teacher: {r.get('steps')} steps (segmentation; no depth validation)")
             continue
-        best = r.get("best_metric")
+        best, metric = r.get("best_metric"), r.get("best_metric_name") or "abs_rel"
         if best is None:
-            lines.append(f"{stage}: {r.get('steps')} steps, no validation AbsRel")
+            lines.append(f"{stage}: {r.get('steps')} steps, no validation {METRIC_NAMES[metric]}")
             continue
-        line = f"{stage}: best validation AbsRel {best:.4f} (epoch {r.get('best_epoch')})"
+        line = f"{stage}: best validation {METRIC_NAMES[metric]} {best:.4f} (epoch {r.get('best_epoch')})"
         for key, what in (("untrained_val", "untrained"), ("constant_val", "constant prediction")):
-            ref = (r.get(key) or {}).get("abs_rel")
+            ref = (r.get(key) or {}).get(metric)
             if ref is not None:
                 line += f"; {what} {ref:.4f}"
         lines.append(line)

@@ -6,7 +6,8 @@
 Validation depth is sparse lidar (png /256); metrics use the Garg crop capped at 80 m. Paper
 (100 epochs, lr 1e-4, GPU): AbsRel 0.103, delta1 0.889 on the Eigen split. Needs a GPU.
 A KITTI user without segmentation labels passes a converted teacher with
---config.model.teacher_checkpoint=DIR (tools/convert_checkpoint.py).
+--config.model.teacher_checkpoint=DIR (tools/convert_checkpoint.py --model segnet_encoder); the
+teacher stage is then skipped.
 """
 
 from borejax.config import paper_config

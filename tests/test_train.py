@@ -271,6 +271,99 @@ def test_non_finite_loss_stops_and_keeps_last_checkpoint(shared, tmp_path, capsy
     assert not (workdir / "stage1" / "done.json").exists()
 
 
+def _video_like_dataset(root: pathlib.Path, out: pathlib.Path) -> pathlib.Path:
+    """A copy of a synthetic SC-Depth layout without what a video gives none of: segmentation
+    labels and GT depth (frames, cam.txt, pseudo depth and the scene lists stay)."""
+    import shutil
+
+    shutil.copytree(root / "training", out / "training",
+                    ignore=shutil.ignore_patterns("label", "depth"))
+    return out
+
+
+@SMOKE_GROUP
+def test_video_data_trains_with_photometric_validation_and_a_given_teacher(smoke_run, shared, tmp_path, capsys):
+    """Data from a video (no labels, no GT depth): the run stops before training and says what to
+    do; with --config.data.val_mode=photo and a trained teacher it runs stage 1 and stage 2,
+    choosing the best epoch by the validation photometric loss; the teacher stage is skipped."""
+    from borejax import train
+
+    data = _video_like_dataset(train.dataset_root(train.load_config_file(SMOKE)), tmp_path / "video")
+    teacher = smoke_run["workdir"] / "teacher" / "best"
+    base = ["--config", SMOKE, "--config.data.kind=folder", f"--config.data.root={data}",
+            "--config.stage1.steps_per_epoch=1", "--config.stage2.steps_per_epoch=1"]
+
+    wd = tmp_path / "run"
+    assert train.main(base + ["--workdir", str(wd)]) == 2
+    err = capsys.readouterr().err
+    assert str(data / "training") in err and "label" in err
+    assert "--config.model.teacher_checkpoint=" in err and "--config.stage=stage1" in err
+    assert not (wd / "teacher").exists()  # nothing trained
+    assert train.main(base + ["--workdir", str(wd), "--config.stage=stage1"]) == 2
+    err = capsys.readouterr().err
+    assert "depth" in err and "--config.data.val_mode=photo" in err and not (wd / "stage1").exists()
+
+    rc = train.main(base + ["--workdir", str(wd), "--config.data.val_mode=photo",
+                            f"--config.model.teacher_checkpoint={teacher}"])
+    out = capsys.readouterr().out
+    assert rc == 0
+    assert not (wd / "teacher").exists()
+    s1 = json.loads((wd / "stage1" / "done.json").read_text())
+    assert s1["best_metric_name"] == "photo" and s1["constant_val"] is None
+    records = [json.loads(x) for x in (wd / "metrics.jsonl").read_text().splitlines()]
+    val1 = [r for r in records if r["stage"] == "stage1" and r["kind"] == "val"]
+    assert len(val1) == 2 and all("photo" in r and "abs_rel" not in r for r in val1)
+    assert s1["best_metric"] == min(r["photo"] for r in val1) > 0
+    # the untrained network's score is a different number: validation sees the weights
+    assert s1["untrained_val"]["photo"] not in [r["photo"] for r in val1]
+    s2 = json.loads((wd / "stage2" / "done.json").read_text())
+    assert s2["best_metric_name"] == "photo" and np.isfinite(s2["best_metric"])
+    assert all(r["semantic"] > 0 for r in records if r["stage"] == "stage2" and r["kind"] == "train")
+    assert "stage1: best validation photometric loss" in out and "; untrained " in out
+    assert (wd / "export" / "depthnet").is_dir() and (wd / "curves.png").stat().st_size > 1000
+
+
+def test_teacher_checkpoint_is_a_segnet_or_its_encoder(tmp_path):
+    """model.teacher_checkpoint takes the teacher stage's SegNet or an encoder alone (what
+    tools/convert_checkpoint.py --model segnet_encoder writes); stage 2 gets the encoder either
+    way, and a wrong model, encoder size or tree is refused with the folder's name."""
+    import jax
+    import jax.numpy as jnp
+
+    from borejax import checkpoint, train
+    from borejax.config import base_config
+    from borejax.models import MPViT, SegNet, encoder_config, init_variables
+
+    x = jax.ShapeDtypeStruct((1, 64, 64, 3), jnp.float32)
+    seg = init_variables(SegNet(num_classes=7, encoder="mpvit_micro"), 3, x, train=False)
+    enc = init_variables(MPViT(encoder_config("mpvit_micro")), 4, x, train=False)
+    seg_dir = checkpoint.save_variables(tmp_path / "seg", seg, {"model": "segnet", "encoder": "mpvit_micro"})
+    enc_dir = checkpoint.save_variables(tmp_path / "enc", enc, {"model": "segnet_encoder", "encoder": "mpvit_micro"})
+    config = base_config()
+    config.model.teacher_encoder = "mpvit_micro"
+    leaves = jax.tree_util.tree_leaves
+    for folder, want in ((seg_dir, {k: {"encoder": v["encoder"]} for k, v in seg.items()}),
+                         (enc_dir, {k: {"encoder": v} for k, v in enc.items()})):
+        config.model.teacher_checkpoint = str(folder)
+        got = train._teacher_vars(config, tmp_path)
+        assert jax.tree_util.tree_structure(got) == jax.tree_util.tree_structure(want)
+        for a, b in zip(leaves(got), leaves(want)):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+    config.model.teacher_encoder = "mpvit_tiny_mlp4"
+    with pytest.raises(train.TrainingError, match="--config.model.teacher_encoder=mpvit_micro"):
+        train._teacher_vars(config, tmp_path)
+    config.model.teacher_encoder = "mpvit_micro"
+    bad = jax.tree_util.tree_map(lambda v: np.zeros((2,) + np.shape(v)), enc)
+    bad_dir = checkpoint.save_variables(tmp_path / "bad", bad, {"model": "segnet_encoder"})
+    depth_dir = checkpoint.save_variables(tmp_path / "depth", enc, {"model": "depthnet"})
+    for folder, message in ((bad_dir, "has shape"), (depth_dir, "expected a teacher")):
+        config.model.teacher_checkpoint = str(folder)
+        with pytest.raises(train.TrainingError, match=message) as info:
+            train._teacher_vars(config, tmp_path)
+        assert str(folder) in str(info.value)
+
+
 WORKER = textwrap.dedent(
     """
     import os, sys, json
