@@ -64,6 +64,28 @@ def test_video_to_dataset_image_folder(tmp_path):
     assert loader.num_samples == 5 and loader.batch(0)["ref_imgs"].shape == (2, 2, 8, 8, 3)
 
 
+def test_video_to_dataset_crop_keeps_pixels_square(tmp_path):
+    """--crop: the centred window of the output's aspect ratio, then the resize; K follows both."""
+    src = tmp_path / "frames"
+    for i, f in enumerate(_frames()):
+        dio.write_image(src / f"f{i:03d}.png", f)
+    scene = v2d.convert(src, tmp_path / "out", "sq", hfov=90.0, height=12, width=12, crop=True, ext=".png",
+                        progress=False)
+    for path, i in zip(dio.list_images(scene), [0, 1, 2, 5, 6, 7, 8]):
+        np.testing.assert_array_equal(dio.read_image(path), transforms.resize(_frames()[i][:, 4:28], 12, 12))
+    # f = 16 at 32 wide; the 24x24 window starts at x 4 (cx 15.5 -> 11.5); then halved
+    K = dio.read_intrinsics(scene / "cam.txt")
+    np.testing.assert_allclose(K, [[8.0, 0, 5.5], [0, 8.0, 5.5], [0, 0, 1]])
+    stretched = v2d.convert(src, tmp_path / "out", "st", hfov=90.0, height=12, width=12, ext=".png", progress=False)
+    K = dio.read_intrinsics(stretched / "cam.txt")
+    assert K[0, 0] == pytest.approx(6.0) and K[1, 1] == pytest.approx(8.0)  # without --crop: stretched
+    assert v2d.centre_crop_box(24, 32, 256, 320) == (0, 1, 24, 30)
+    assert v2d.centre_crop_box(1080, 1920, 256, 320) == (0, 285, 1080, 1350)
+    assert v2d.centre_crop_box(480, 640, 256, 832) == (141, 0, 197, 640)
+    with pytest.raises(DataError, match="--crop needs --height"):
+        v2d.convert(src, tmp_path / "out", "x", hfov=90.0, crop=True, progress=False)
+
+
 def test_video_to_dataset_video_file_and_K_file(tmp_path):
     video = tmp_path / "clip.avi"
     writer = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"MJPG"), 10, (32, 24))

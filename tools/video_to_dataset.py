@@ -8,10 +8,15 @@ last kept frame (a static camera gives no parallax) are dropped: the mean absolu
 small grey versions, computed in float32 (uint8 subtraction would wrap around), must reach
 --min-diff grey levels. The scene is written to a temporary folder and renamed when complete.
 
+--height/--width resize every frame, K with it. When the output's aspect ratio differs from the
+input's (16:9 video to 256x320), the resize stretches the picture (K's fx and fy then differ, and
+the losses use both); --crop first cuts the largest centred window of the output's aspect ratio,
+so pixels stay square and the camera at inference can be prepared the same way.
+
 Example::
 
     python tools/video_to_dataset.py --input walk.mp4 --output data/mine --scene walk \\
-        --hfov 70 --height 256 --width 320
+        --hfov 70 --height 256 --width 320 --crop
 """
 
 from __future__ import annotations
@@ -75,9 +80,19 @@ def grey_signature(rgb: np.ndarray, size: int) -> np.ndarray:
     return cv2.cvtColor(small, cv2.COLOR_RGB2GRAY).astype(np.float32)
 
 
+def centre_crop_box(h0: int, w0: int, height: int, width: int) -> tuple[int, int, int, int]:
+    """(y0, x0, h, w): the largest centred window of an h0 x w0 image with the aspect ratio of
+    height x width."""
+    if w0 * height > h0 * width:  # wider than the output: cut the sides
+        h, w = h0, min(w0, round(h0 * width / height))
+    else:
+        h, w = min(h0, round(w0 * height / width)), w0
+    return (h0 - h) // 2, (w0 - w) // 2, h, w
+
+
 def convert(source, output, scene: str, *, K: np.ndarray | None = None, hfov: float | None = None,
-            height: int | None = None, width: int | None = None, min_diff: float = 2.0, diff_size: int = 64,
-            max_frames: int | None = None, ext: str = ".jpg", scene_list: str | None = "train",
+            height: int | None = None, width: int | None = None, crop: bool = False, min_diff: float = 2.0,
+            diff_size: int = 64, max_frames: int | None = None, ext: str = ".jpg", scene_list: str | None = "train",
             overwrite: bool = False, progress: bool = True) -> pathlib.Path:
     """Write the scene; returns its folder. See the module docstring."""
     from tqdm import tqdm
@@ -87,6 +102,8 @@ def convert(source, output, scene: str, *, K: np.ndarray | None = None, hfov: fl
         raise DataError("give exactly one of --K (a 3x3 K file) or --hfov (degrees)")
     if (height is None) != (width is None):
         raise DataError("--height and --width go together (or leave both out to keep the input size)")
+    if crop and height is None:
+        raise DataError("--crop needs --height and --width (the aspect ratio to crop to)")
     if not scene or "/" in scene or scene.startswith("."):
         raise DataError(f"--scene must be a plain folder name, got {scene!r}")
     frames, count = read_frames(source)
@@ -97,13 +114,14 @@ def convert(source, output, scene: str, *, K: np.ndarray | None = None, hfov: fl
         for rgb in bar:
             if in_size is None:
                 in_size = rgb.shape[:2]
+                y0, x0, ch, cw = centre_crop_box(*in_size, height, width) if crop else (0, 0, *in_size)
             elif rgb.shape[:2] != in_size:
                 raise DataError(f"{source}: frame size changed from {in_size} to {rgb.shape[:2]} (expected one size)")
             sig = grey_signature(rgb, diff_size)
             if last_sig is not None and float(np.mean(np.abs(sig - last_sig))) < min_diff:
                 continue
             last_sig = sig
-            out = transforms.resize(rgb, height, width) if height else rgb
+            out = transforms.resize(rgb[y0:y0 + ch, x0:x0 + cw], height, width) if height else rgb
             dio.write_image(tmp / f"{kept:06d}{ext}", out)
             kept += 1
             bar.set_postfix(kept=kept)
@@ -119,7 +137,7 @@ def convert(source, output, scene: str, *, K: np.ndarray | None = None, hfov: fl
         if K is None:
             K = intrinsics_from_hfov(hfov, h0, w0)
         if height:
-            K = transforms.scale_intrinsics(K, width / w0, height / h0)
+            K = transforms.scale_intrinsics(transforms.crop_intrinsics(K, x0, y0), width / cw, height / ch)
         dio.write_text(tmp / "cam.txt", dio.format_matrix(K))
     if scene_list:
         list_path = output / "training" / f"{scene_list}.txt"
@@ -135,7 +153,7 @@ def main(argv=None) -> int:
         "writes OUTPUT/training/<scene>/{000000.jpg,...,cam.txt} and appends the scene to OUTPUT/training/train.txt "
         "(see --list). Near-static frames are dropped.",
         epilog="example: python tools/video_to_dataset.py --input walk.mp4 --output data/mine --scene walk --hfov 70 "
-        "--height 256 --width 320",
+        "--height 256 --width 320 --crop",
     )
     parser.add_argument("--input", required=True, type=pathlib.Path, help="video file or folder of jpg/png frames")
     parser.add_argument("--output", required=True, type=pathlib.Path, help="dataset root (created if missing)")
@@ -145,6 +163,8 @@ def main(argv=None) -> int:
     cam.add_argument("--hfov", type=float, help="horizontal field of view in degrees (square pixels, centred)")
     parser.add_argument("--height", type=int, default=None, help="resize frames to this height (with --width)")
     parser.add_argument("--width", type=int, default=None, help="resize frames to this width (with --height)")
+    parser.add_argument("--crop", action="store_true",
+                        help="centre-crop to the --height/--width aspect ratio before resizing (square pixels)")
     parser.add_argument("--min-diff", type=float, default=2.0,
                         help="keep a frame when its mean abs grey difference to the last kept one is at least this "
                         "(0-255 scale; default 2.0)")
@@ -157,7 +177,8 @@ def main(argv=None) -> int:
     try:
         K = dio.read_intrinsics(args.K) if args.K is not None else None
         folder = convert(args.input, args.output, args.scene or args.input.stem, K=K, hfov=args.hfov,
-                         height=args.height, width=args.width, min_diff=args.min_diff, diff_size=args.diff_size,
+                         height=args.height, width=args.width, crop=args.crop, min_diff=args.min_diff,
+                         diff_size=args.diff_size,
                          max_frames=args.max_frames, ext=args.ext, scene_list=None if args.list == "none" else args.list,
                          overwrite=args.overwrite)
     except DataError as e:
