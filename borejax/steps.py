@@ -132,9 +132,7 @@ def make_photo_eval(depth_net: DepthNet, pose_net: PoseNet, weights: losses.Loss
             depth_net, pose_net, params, batch_stats, batch, train=False)
         photo, _, _ = losses.photo_and_geometry_loss(
             batch["tgt_img"], [batch["ref_imgs"][:, i] for i in range(batch["ref_imgs"].shape[1])],
-            tgt_depth, ref_depths, poses, poses_inv, batch["K"],
-            use_ssim=weights.use_ssim, auto_mask=weights.auto_mask, dynamic_weight=weights.dynamic_weight,
-            min_optimize=weights.min_optimize, min_pixels=weights.min_valid_pixels, sampling=weights.sampling)
+            tgt_depth, ref_depths, poses, poses_inv, batch["K"], **weights.photometric_options())
         return photo, tgt_depth
 
     return fn

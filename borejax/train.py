@@ -346,25 +346,29 @@ VAL_METRICS = {"depth": "abs_rel", "photo": "photo"}
 METRIC_NAMES = {"abs_rel": "AbsRel", "photo": "photometric loss"}
 
 
-def validate_photo(eval_fn, variables: PyTree, root: pathlib.Path, config) -> tuple[dict, np.ndarray]:
-    """SC-Depth's photometric validation, for data without GT depth: the mean L_view of both
-    networks (eval mode) over the validation scenes' frame windows, unaugmented, in file order.
-    `eval_fn` is the jitted `steps.make_photo_eval` function; `variables` holds host copies of
-    {"params", "batch_stats"} of both networks. Only whole batches are scored (one compile)."""
+def photo_val_loader(root: pathlib.Path, config):
+    """The validation scenes' frame windows for `validate_photo` (no pseudo depth needed)."""
     from borejax.data import pipeline
 
-    loader = pipeline.TrainLoader(root, split="val", height=config.data.height, width=config.data.width,
-                                  batch_size=1, seed=config.seed, frame_k=config.data.frame_k,
-                                  num_refs=config.data.num_refs, pseudo_dir=None, augment=False, num_workers=0)
+    return pipeline.TrainLoader(root, split="val", height=config.data.height, width=config.data.width,
+                                batch_size=1, seed=config.seed, frame_k=config.data.frame_k,
+                                num_refs=config.data.num_refs, pseudo_dir=None, augment=False, num_workers=0)
+
+
+def validate_photo(eval_fn, variables: PyTree, loader, config) -> tuple[dict, np.ndarray]:
+    """SC-Depth's photometric validation, for data without GT depth: the mean L_view of both
+    networks (eval mode) over the validation scenes' frame windows (`photo_val_loader`),
+    unaugmented, in file order. `eval_fn` is the jitted `steps.make_photo_eval` function;
+    `variables` holds host copies of {"params", "batch_stats"} of both networks. Only whole
+    batches are scored (one compile)."""
     b = min(config.data.val_batch_size, loader.num_samples)
     n_batches = loader.num_samples // b
     if config.data.val_max_batches:
         n_batches = min(n_batches, config.data.val_max_batches)
     total, shown = 0.0, None
     for i in range(n_batches):
-        samples = [loader.load_sample(j, None) for j in range(i * b, (i + 1) * b)]
-        batch = {k: np.stack([x[k] for x in samples]) for k in samples[0]}
-        photo, depth = eval_fn(variables["params"], variables["batch_stats"], batch)
+        photo, depth = eval_fn(variables["params"], variables["batch_stats"],
+                               loader.unaugmented_batch(range(i * b, (i + 1) * b)))
         total += float(photo)
         if shown is None:
             shown = np.asarray(depth)[: config.data.num_val_images, ..., 0]
@@ -382,11 +386,12 @@ def make_validator(config, root: pathlib.Path, depth_net: DepthNet, pose_net: Po
     metrics against the validation GT ("depth") or the photometric loss ("photo")."""
     if config.data.val_mode == "photo":
         eval_fn = _photo_eval_fn(depth_net, pose_net, loss_weights(config, "stage1"))
+        loader = photo_val_loader(root, config)  # once per stage: the scene lists and K files
 
         def validator(state, baseline: bool = False):
             del baseline  # a constant prediction needs GT depth
             variables = to_host({"params": state.params, "batch_stats": state.batch_stats})
-            return validate_photo(eval_fn, variables, root, config)
+            return validate_photo(eval_fn, variables, loader, config)
     else:
         def validator(state, baseline: bool = False):
             variables = to_host({"params": state.params["depth"], "batch_stats": state.batch_stats["depth"]})

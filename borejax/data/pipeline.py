@@ -133,7 +133,11 @@ class TrainLoader:
             self.load_sample(int(idx), np.random.default_rng(np.random.SeedSequence([self.seed, step, offset + j])))
             for j, idx in enumerate(self.batch_indices(step))
         ]
-        return {k: np.stack([s[k] for s in samples]) for k in samples[0]}
+        return _stack(samples)
+
+    def unaugmented_batch(self, indices) -> dict:
+        """Samples `indices` (of `samples`, in that order) without augmentation: validation batches."""
+        return _stack([self.load_sample(int(i), None) for i in indices])
 
     def iterate(self, start_step: int = 0, stop_step: int | None = None) -> Iterator[dict]:
         """Yield `batch(s)` for s = start_step, start_step + 1, ... (up to `stop_step`, exclusive;
@@ -225,6 +229,10 @@ def eval_items(root, split: str, *, depth_scale: float | None = None, split_file
     if split == "ibims":
         return testsets.ibims(root, depth_scale=depth_scale or testsets.IBIMS_SCALE)
     raise DataError(f"unknown evaluation split {split!r} (expected one of {', '.join(EVAL_SPLITS)})")
+
+
+def _stack(samples: list[dict]) -> dict:
+    return {k: np.stack([s[k] for s in samples]) for k in samples[0]}
 
 
 def eval_batches(root, split: str, *, height: int, width: int, batch_size: int, depth_scale: float | None = None,

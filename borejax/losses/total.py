@@ -80,6 +80,12 @@ class LossWeights:
         if self.sampling not in ("lineage", "exact"):
             raise ValueError(f"LossWeights.sampling must be 'lineage' or 'exact', got {self.sampling!r}")
 
+    def photometric_options(self) -> dict:
+        """The photometric switches as `photo_and_geometry_loss` keyword arguments (the training
+        loss and the photometric validation use the same ones)."""
+        return {"use_ssim": self.use_ssim, "auto_mask": self.auto_mask, "dynamic_weight": self.dynamic_weight,
+                "min_optimize": self.min_optimize, "min_pixels": self.min_valid_pixels, "sampling": self.sampling}
+
     @classmethod
     def from_mapping(cls, values: Mapping[str, Any]) -> "LossWeights":
         """Build from a dict / ConfigDict; an unknown key is a ValueError that names it."""
@@ -140,10 +146,7 @@ def total_loss(
     aux = {k: zero for k in AUX_KEYS}
 
     photo, geometry, dynamic_mask = photo_and_geometry_loss(
-        tgt_img, ref_imgs, tgt_depth, ref_depths, poses, poses_inv, K,
-        use_ssim=w.use_ssim, auto_mask=w.auto_mask, dynamic_weight=w.dynamic_weight,
-        min_optimize=w.min_optimize, min_pixels=w.min_valid_pixels, sampling=w.sampling,
-    )  # fmt: skip
+        tgt_img, ref_imgs, tgt_depth, ref_depths, poses, poses_inv, K, **w.photometric_options())
     aux["photo"], aux["geometry"] = photo, geometry
     loss = w.photo * photo + w.geometry * geometry
 
