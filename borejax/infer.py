@@ -22,8 +22,11 @@ into ``--output`` (default: ``<input>_depth`` beside the input):
   view in degrees, principal point at the centre).
 
 Images are resized to the network size (``--height`` x ``--width``, multiples of 32) and the depth
-is resized back. All outputs appear at once at the end (written in a hidden staging folder, then
-moved), so a failure leaves nothing half-written.
+is resized back. With ``--crop`` each image is first cut to its largest centred window of the
+network's aspect ratio, as ``tools/video_to_dataset.py --crop`` cuts training frames (a model
+trained on those then sees the same undistorted pixels); the outputs cover that window, and the
+K of ``--ply`` is cropped with it. All outputs appear at once at the end (written in a hidden
+staging folder, then moved), so a failure leaves nothing half-written.
 """
 
 from __future__ import annotations
@@ -334,13 +337,15 @@ def run_inference(
     fov: float | None = None,
     png_scale: float = PNG_SCALE,
     cmap: str = "magma",
+    crop: bool = False,
     progress: bool = True,
 ) -> list[str]:
     """Predict depth for every frame of ``input_path`` and write the outputs (see module doc).
 
     ``predict`` maps (B, height, width, 3) float32 [0, 1] → (B, height, width) depth (e.g.
     :func:`make_predictor`). Every batch is padded to ``batch_size`` so the model compiles once.
-    Returns the names of the processed frames.
+    ``crop``: each frame is cut to its centred window of the network's aspect ratio first (the
+    outputs then have the window's size). Returns the names of the processed frames.
     """
     import cv2
     from tqdm import tqdm
@@ -354,11 +359,15 @@ def run_inference(
     with _staging(output) as stage, tqdm(total=total, unit="img", desc="depth", disable=not progress) as bar:
         for batch in _batches(iter_frames(input_path), batch_size):
             net_in = np.zeros((batch_size, height, width, 3), np.float32)
-            for k, (_, img) in enumerate(batch):
-                net_in[k] = transforms.resize(img, height, width).astype(np.float32) / np.float32(255.0)
+            boxes = [transforms.centre_crop_box(*img.shape[:2], height, width) if crop else (0, 0, *img.shape[:2])
+                     for _, img in batch]
+            for k, (_, full) in enumerate(batch):
+                y0, x0, h, w = boxes[k]
+                net_in[k] = transforms.resize(full[y0:y0 + h, x0:x0 + w], height, width).astype(np.float32) / np.float32(255.0)
             depth_net = predict(net_in)
-            for k, (name, img) in enumerate(batch):
-                h, w = img.shape[:2]
+            for k, (name, full) in enumerate(batch):
+                y0, x0, h, w = boxes[k]
+                img = full[y0:y0 + h, x0:x0 + w]
                 depth = cv2.resize(np.ascontiguousarray(depth_net[k], np.float32), (w, h),
                                    interpolation=cv2.INTER_LINEAR)
                 np.save(stage / f"{name}_depth.npy", depth.astype(np.float32))
@@ -366,7 +375,8 @@ def run_inference(
                 color_rgb = viz.colorize(depth, cmap=cmap, invert=True)
                 _imwrite(stage / f"{name}_color.png", color_rgb[:, :, ::-1])  # cv2 writes BGR
                 if ply:
-                    K_img = K if K is not None else intrinsics_from_fov(fov, h, w)
+                    K_img = K if K is not None else intrinsics_from_fov(fov, *full.shape[:2])
+                    K_img = transforms.crop_intrinsics(K_img, x0, y0)  # K of the window
                     write_ply(stage / f"{name}.ply", backproject(depth, K_img), img)
                 names.append(name)
             bar.update(len(batch))
@@ -387,14 +397,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--output", help="output folder (default: <input>_depth beside the input)")
     p.add_argument("--height", type=int, help=f"network input height, multiple of 32 (default: checkpoint's, else {DEFAULT_HEIGHT})")
     p.add_argument("--width", type=int, help=f"network input width, multiple of 32 (default: checkpoint's, else {DEFAULT_WIDTH})")
+    p.add_argument("--crop", action="store_true",
+                   help="centre-crop each image to the network's aspect ratio before resizing, as "
+                        "tools/video_to_dataset.py --crop does (the outputs cover the cropped window)")
     p.add_argument("--batch-size", type=int, default=1, help="images per forward pass (default 1)")
     p.add_argument("--png-scale", type=float, default=PNG_SCALE,
                    help="16-bit png counts per depth unit (default 1000: millimetres)")
     p.add_argument("--cmap", default="magma", help="matplotlib colormap of the colour png (default magma)")
     p.add_argument("--ply", action="store_true", help="also write a coloured point cloud per frame")
     cam = p.add_mutually_exclusive_group()
-    cam.add_argument("--intrinsics", help="3x3 K (9 numbers) at the input resolution, for --ply")
-    cam.add_argument("--fov", type=float, help="horizontal field of view in degrees, for --ply")
+    cam.add_argument("--intrinsics", help="3x3 K (9 numbers) at the input resolution (before --crop), for --ply")
+    cam.add_argument("--fov", type=float, help="horizontal field of view of the input in degrees (before --crop), for --ply")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     return p
 
@@ -455,7 +468,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         predict = make_predictor(model, variables)
         names = run_inference(predict, inp, output, height=height, width=width, batch_size=args.batch_size,
                               ply=args.ply, K=K, fov=args.fov, png_scale=args.png_scale, cmap=args.cmap,
-                              progress=not args.no_progress)
+                              crop=args.crop, progress=not args.no_progress)
     except UserError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

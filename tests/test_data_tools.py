@@ -79,9 +79,9 @@ def test_video_to_dataset_crop_keeps_pixels_square(tmp_path):
     stretched = v2d.convert(src, tmp_path / "out", "st", hfov=90.0, height=12, width=12, ext=".png", progress=False)
     K = dio.read_intrinsics(stretched / "cam.txt")
     assert K[0, 0] == pytest.approx(6.0) and K[1, 1] == pytest.approx(8.0)  # without --crop: stretched
-    assert v2d.centre_crop_box(24, 32, 256, 320) == (0, 1, 24, 30)
-    assert v2d.centre_crop_box(1080, 1920, 256, 320) == (0, 285, 1080, 1350)
-    assert v2d.centre_crop_box(480, 640, 256, 832) == (141, 0, 197, 640)
+    assert transforms.centre_crop_box(24, 32, 256, 320) == (0, 1, 24, 30)
+    assert transforms.centre_crop_box(1080, 1920, 256, 320) == (0, 285, 1080, 1350)
+    assert transforms.centre_crop_box(480, 640, 256, 832) == (141, 0, 197, 640)
     with pytest.raises(DataError, match="--crop needs --height"):
         v2d.convert(src, tmp_path / "out", "x", hfov=90.0, crop=True, progress=False)
 

@@ -145,6 +145,35 @@ def test_single_image_and_fov(setup, tmp_path):
     assert K[0, 0] == pytest.approx(32.0) and K[0, 2] == pytest.approx(31.5)
 
 
+def test_crop_is_the_centre_window_with_its_K(setup, tmp_path):
+    """--crop on a 90x120 image for a 64x96 network: the same outputs as the plain run on the
+    image's centred 80x120 window (rows 5-84) with the window's K, for depth, colour and --ply."""
+    full = cv2.imread(str(setup["imgs"] / "im2.png"))
+    win = tmp_path / "win"
+    win.mkdir()
+    cv2.imwrite(str(win / "im2.png"), full[5:85])
+    (tmp_path / "K.txt").write_text("80 0 59.5\n0 80 44.5\n0 0 1\n")
+    (tmp_path / "Kwin.txt").write_text("80 0 59.5\n0 80 39.5\n0 0 1\n")
+    common = ["--height", H, "--width", W, "--batch-size", BATCH, "--ply"]
+    assert _run("--checkpoint", setup["ckpt"], "--input", setup["imgs"] / "im2.png", "--output", tmp_path / "c",
+                "--crop", "--intrinsics", tmp_path / "K.txt", *common) == 0
+    assert _run("--checkpoint", setup["ckpt"], "--input", win / "im2.png", "--output", tmp_path / "w",
+                "--intrinsics", tmp_path / "Kwin.txt", *common) == 0
+    cropped = np.load(tmp_path / "c" / "im2_depth.npy")
+    assert cropped.shape == (80, 120)
+    np.testing.assert_array_equal(cropped, np.load(tmp_path / "w" / "im2_depth.npy"))
+    for name in ("im2_depth.png", "im2_color.png", "im2.ply"):
+        assert (tmp_path / "c" / name).read_bytes() == (tmp_path / "w" / name).read_bytes(), name
+    # --fov is the input's field of view: the window keeps its focal length.
+    assert _run("--checkpoint", setup["ckpt"], "--input", setup["imgs"] / "im2.png", "--output", tmp_path / "f",
+                "--crop", "--fov", 90, *common) == 0
+    K = infer.intrinsics_from_fov(90.0, 90, 120)
+    (tmp_path / "Kfov.txt").write_text(f"{K[0, 0]} 0 {K[0, 2]}\n0 {K[1, 1]} {K[1, 2] - 5}\n0 0 1\n")
+    assert _run("--checkpoint", setup["ckpt"], "--input", win / "im2.png", "--output", tmp_path / "wf",
+                "--intrinsics", tmp_path / "Kfov.txt", *common) == 0
+    assert (tmp_path / "f" / "im2.ply").read_bytes() == (tmp_path / "wf" / "im2.ply").read_bytes()
+
+
 def test_video_frames(setup, tmp_path):
     video = tmp_path / "clip.avi"
     writer = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"MJPG"), 5, (80, 60))

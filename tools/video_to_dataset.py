@@ -80,16 +80,6 @@ def grey_signature(rgb: np.ndarray, size: int) -> np.ndarray:
     return cv2.cvtColor(small, cv2.COLOR_RGB2GRAY).astype(np.float32)
 
 
-def centre_crop_box(h0: int, w0: int, height: int, width: int) -> tuple[int, int, int, int]:
-    """(y0, x0, h, w): the largest centred window of an h0 x w0 image with the aspect ratio of
-    height x width."""
-    if w0 * height > h0 * width:  # wider than the output: cut the sides
-        h, w = h0, min(w0, round(h0 * width / height))
-    else:
-        h, w = min(h0, round(w0 * height / width)), w0
-    return (h0 - h) // 2, (w0 - w) // 2, h, w
-
-
 def convert(source, output, scene: str, *, K: np.ndarray | None = None, hfov: float | None = None,
             height: int | None = None, width: int | None = None, crop: bool = False, min_diff: float = 2.0,
             diff_size: int = 64, max_frames: int | None = None, ext: str = ".jpg", scene_list: str | None = "train",
@@ -114,7 +104,7 @@ def convert(source, output, scene: str, *, K: np.ndarray | None = None, hfov: fl
         for rgb in bar:
             if in_size is None:
                 in_size = rgb.shape[:2]
-                y0, x0, ch, cw = centre_crop_box(*in_size, height, width) if crop else (0, 0, *in_size)
+                y0, x0, ch, cw = transforms.centre_crop_box(*in_size, height, width) if crop else (0, 0, *in_size)
             elif rgb.shape[:2] != in_size:
                 raise DataError(f"{source}: frame size changed from {in_size} to {rgb.shape[:2]} (expected one size)")
             sig = grey_signature(rgb, diff_size)

@@ -61,6 +61,16 @@ def crop_intrinsics(K: np.ndarray, x0: int, y0: int) -> np.ndarray:
     return K
 
 
+def centre_crop_box(h0: int, w0: int, height: int, width: int) -> tuple[int, int, int, int]:
+    """(y0, x0, h, w): the largest centred window of an h0 x w0 image with the aspect ratio of
+    height x width (so that resizing it to height x width keeps pixels square)."""
+    if w0 * height > h0 * width:  # wider than the output: cut the sides
+        h, w = h0, min(w0, round(h0 * width / height))
+    else:
+        h, w = min(h0, round(w0 * height / width)), w0
+    return (h0 - h) // 2, (w0 - w) // 2, h, w
+
+
 def flip_intrinsics(K: np.ndarray, width: int) -> np.ndarray:
     """K after mirroring a `width`-wide image left-right (u -> W - 1 - u)."""
     K = np.array(K, dtype=np.float64)
