@@ -46,7 +46,9 @@ def base_config() -> ml_collections.ConfigDict:
     # Optional converted checkpoints (tools/convert_checkpoint.py output directories).
     # A whole network, or an encoder alone (the decoder then starts from random weights): an
     # ImageNet MPViT (--model mpvit_tiny) for init_depth, torchvision's ResNet18 (--model
-    # posenet_encoder) for init_pose, as the paper starts.
+    # posenet_encoder) for init_pose, as the paper starts. init_depth also takes a SegNet whose
+    # encoder is model.encoder (a teacher stage run with model.teacher_encoder=mpvit_tiny) and
+    # uses its encoder: the stand-in for ImageNet on the synthetic set (BENCHMARKS.md).
     c.model.init_depth = ""     # DepthNet or MPViT encoder to start stage 1 from
     c.model.init_pose = ""      # PoseNet or ResNet18 encoder to start stage 1 from
     # A trained teacher, which skips the teacher stage: a SegNet (a teacher stage's best) or its

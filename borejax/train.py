@@ -166,7 +166,7 @@ def init_depth_pose(config, seed: int, height: int, width: int):
     dv = init_variables(depth_net, seed, x, train=False)
     pv = init_variables(pose_net, seed + 1, x, x, train=False)
     if config.model.init_depth:
-        dv = _load_init(config.model.init_depth, dv, "depthnet", DEPTH_ENCODER_MODELS)
+        dv = _load_init(config.model.init_depth, dv, "depthnet", DEPTH_ENCODER_MODELS, config.model.encoder)
     if config.model.init_pose:
         pv = _load_init(config.model.init_pose, pv, "posenet", ("posenet_encoder",))
     params = {"depth": dv["params"], "pose": pv["params"]}
@@ -180,10 +180,20 @@ def init_depth_pose(config, seed: int, height: int, width: int):
 DEPTH_ENCODER_MODELS = (*sorted(ENCODER_CONFIGS), "segnet_encoder")
 
 
-def _load_init(path: str, fresh: PyTree, what: str, encoder_models: tuple[str, ...]) -> PyTree:
+def _load_init(path: str, fresh: PyTree, what: str, encoder_models: tuple[str, ...],
+               encoder_name: str | None = None) -> PyTree:
     """Converted weights to start `what` from: the whole network, or its encoder alone (the
-    paper's start from ImageNet), which replaces the fresh encoder and keeps the fresh decoder."""
+    paper's start from ImageNet), which replaces the fresh encoder and keeps the fresh decoder.
+    DepthNet also starts from a SegNet's encoder (a teacher stage's best with the depth encoder's
+    architecture): segmentation on the data's own labels, where no ImageNet weights exist."""
     loaded, meta = bj_checkpoint.load_variables(path)
+    if what == "depthnet" and meta.get("model") == "segnet":
+        if meta.get("encoder") != encoder_name:
+            raise TrainingError(f"{path}: a SegNet with a {meta.get('encoder')} encoder, but model.encoder is "
+                                f"{encoder_name!r}; only its encoder starts DepthNet, so they must match (train "
+                                f"that teacher with --config.model.teacher_encoder={encoder_name})")
+        loaded = {k: v["encoder"] for k, v in loaded.items() if isinstance(v, dict) and "encoder" in v}
+        meta = {**meta, "model": encoder_name}
     if meta.get("model") not in encoder_models:
         return _check_matching(path, loaded, meta, fresh, what, f"--model {what}")
     encoder = {k: v["encoder"] for k, v in fresh.items()}

@@ -510,3 +510,23 @@ def test_stage1_starts_from_encoder_only_checkpoints(tmp_path):
     Model.init_depth = str(bad_dir)
     with pytest.raises(train.TrainingError, match=str(bad_dir)):
         train.init_depth_pose(Cfg, 0, 64, 64)
+
+    # a SegNet (a teacher stage's best) with the depth encoder's architecture starts it
+    from borejax.models import SegNet
+    seg = init_variables(SegNet(num_classes=7, encoder="mpvit_micro"), 7,
+                         jax.ShapeDtypeStruct((1, 64, 64, 3), jnp.float32), train=False)
+    seg_dir = checkpoint.save_variables(tmp_path / "seg", seg, {"model": "segnet", "encoder": "mpvit_micro",
+                                                                "num_classes": 7})
+    Model.init_depth = str(seg_dir)
+    _, _, params, stats = train.init_depth_pose(Cfg, 0, 64, 64)
+    for got, want in ((params["depth"]["encoder"], seg["params"]["encoder"]),
+                      (stats["depth"]["encoder"], seg["batch_stats"]["encoder"]),
+                      (params["depth"]["decoder"], fresh_params["depth"]["decoder"])):
+        assert jax.tree_util.tree_structure(got) == jax.tree_util.tree_structure(want)
+        for a, b in zip(leaves(got), leaves(want)):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    # ... and one with another encoder is refused, naming the flag that trains a matching one
+    other = checkpoint.save_variables(tmp_path / "seg4", seg, {"model": "segnet", "encoder": "mpvit_tiny_mlp4"})
+    Model.init_depth = str(other)
+    with pytest.raises(train.TrainingError, match="teacher_encoder=mpvit_micro"):
+        train.init_depth_pose(Cfg, 0, 64, 64)
