@@ -192,13 +192,17 @@ def _load_init(path: str, fresh: PyTree, what: str, encoder_models: tuple[str, .
             raise TrainingError(f"{path}: a SegNet with a {meta.get('encoder')} encoder, but model.encoder is "
                                 f"{encoder_name!r}; only its encoder starts DepthNet, so they must match (train "
                                 f"that teacher with --config.model.teacher_encoder={encoder_name})")
-        loaded = {k: v["encoder"] for k, v in loaded.items() if isinstance(v, dict) and "encoder" in v}
-        meta = {**meta, "model": encoder_name}
+        loaded, meta = _segnet_encoder(loaded), {**meta, "model": encoder_name}
     if meta.get("model") not in encoder_models:
         return _check_matching(path, loaded, meta, fresh, what, f"--model {what}")
     encoder = {k: v["encoder"] for k, v in fresh.items()}
     encoder = _check_matching(path, loaded, meta, encoder, f"{what} encoder", f"--model {meta['model']}")
     return {k: {**v, "encoder": encoder[k]} for k, v in fresh.items()}
+
+
+def _segnet_encoder(variables: PyTree) -> PyTree:
+    """A SegNet's encoder sub-trees: {"params": params["encoder"], "batch_stats": ...}."""
+    return {k: v["encoder"] for k, v in variables.items() if isinstance(v, dict) and "encoder" in v}
 
 
 def _check_matching(path: str, loaded: PyTree, meta: dict, fresh: PyTree, what: str, convert_hint: str) -> PyTree:
@@ -704,7 +708,7 @@ def _teacher_vars(config, workdir: pathlib.Path) -> PyTree:
     if meta.get("model") in DEPTH_ENCODER_MODELS:
         encoder = loaded
     elif meta.get("model") == "segnet":
-        encoder = {k: v["encoder"] for k, v in loaded.items() if isinstance(v, dict) and "encoder" in v}
+        encoder = _segnet_encoder(loaded)
     else:
         raise TrainingError(f"{path}: holds a {meta.get('model')!r} model, expected a teacher: 'segnet' (the "
                             f"teacher stage's) or an encoder ('segnet_encoder', tools/convert_checkpoint.py)")
