@@ -55,6 +55,15 @@ def smoke_run(shared):
     return {"rc": rc, "workdir": workdir, "seconds": time.time() - t0}
 
 
+def _assert_same_tree(got, want) -> None:
+    """The same tree structure and exactly the same arrays."""
+    import jax
+
+    assert jax.tree_util.tree_structure(got) == jax.tree_util.tree_structure(want)
+    for a, b in zip(jax.tree_util.tree_leaves(got), jax.tree_util.tree_leaves(want)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
 def _final_params(workdir: pathlib.Path) -> list[np.ndarray]:
     from borejax import checkpoint
 
@@ -341,14 +350,10 @@ def test_teacher_checkpoint_is_a_segnet_or_its_encoder(tmp_path):
     enc_dir = checkpoint.save_variables(tmp_path / "enc", enc, {"model": "segnet_encoder", "encoder": "mpvit_micro"})
     config = base_config()
     config.model.teacher_encoder = "mpvit_micro"
-    leaves = jax.tree_util.tree_leaves
     for folder, want in ((seg_dir, {k: {"encoder": v["encoder"]} for k, v in seg.items()}),
                          (enc_dir, {k: {"encoder": v} for k, v in enc.items()})):
         config.model.teacher_checkpoint = str(folder)
-        got = train._teacher_vars(config, tmp_path)
-        assert jax.tree_util.tree_structure(got) == jax.tree_util.tree_structure(want)
-        for a, b in zip(leaves(got), leaves(want)):
-            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+        _assert_same_tree(train._teacher_vars(config, tmp_path), want)
 
     config.model.teacher_encoder = "mpvit_tiny_mlp4"
     with pytest.raises(train.TrainingError, match="--config.model.teacher_encoder=mpvit_micro"):
@@ -494,9 +499,7 @@ def test_stage1_starts_from_encoder_only_checkpoints(tmp_path):
                       (params["pose"]["encoder"], resnet["params"]), (stats["pose"]["encoder"], resnet["batch_stats"]),
                       (params["depth"]["decoder"], fresh_params["depth"]["decoder"]),
                       (params["pose"]["decoder"], fresh_params["pose"]["decoder"])):
-        assert jax.tree_util.tree_structure(got) == jax.tree_util.tree_structure(want)
-        for a, b in zip(leaves(got), leaves(want)):
-            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+        _assert_same_tree(got, want)
     # the loaded encoder differs from the fresh one: the test can tell them apart
     for loaded, fresh in ((params["depth"]["encoder"], fresh_params["depth"]["encoder"]),
                           (params["pose"]["encoder"], fresh_params["pose"]["encoder"])):
@@ -522,9 +525,7 @@ def test_stage1_starts_from_encoder_only_checkpoints(tmp_path):
     for got, want in ((params["depth"]["encoder"], seg["params"]["encoder"]),
                       (stats["depth"]["encoder"], seg["batch_stats"]["encoder"]),
                       (params["depth"]["decoder"], fresh_params["depth"]["decoder"])):
-        assert jax.tree_util.tree_structure(got) == jax.tree_util.tree_structure(want)
-        for a, b in zip(leaves(got), leaves(want)):
-            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+        _assert_same_tree(got, want)
     # ... and one with another encoder is refused, naming the flag that trains a matching one
     other = checkpoint.save_variables(tmp_path / "seg4", seg, {"model": "segnet", "encoder": "mpvit_tiny_mlp4"})
     Model.init_depth = str(other)
