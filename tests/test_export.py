@@ -28,6 +28,10 @@ from borejax.models.layers import IMAGENET_MEAN, IMAGENET_STD, ConvBN, batch_nor
 from tests.test_infer import BATCH, H, W, make_checkpoint
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
+# A module fixture is built once per xdist worker: the tests of one export stay on one worker
+# (pyproject's --dist loadgroup), else a second worker exports the network again.
+GOLDEN_GROUP = pytest.mark.xdist_group("export_golden")
+DYNAMIC_GROUP = pytest.mark.xdist_group("export_dynamic")
 
 
 def _export_cli():
@@ -69,6 +73,7 @@ def golden_export(golden, tmp_path_factory):
     return g, out, json.loads(rep.read_text())
 
 
+@GOLDEN_GROUP
 def test_golden_weights_reproduce_pytorch_depth_in_onnxruntime(golden_export):
     g, path, report = golden_export
     x = g["input"].astype(np.float64)  # (1, 3, 256, 320), already ImageNet-normalised
@@ -93,6 +98,7 @@ def test_golden_weights_reproduce_pytorch_depth_in_onnxruntime(golden_export):
     assert report["parity"]["max_rel"] <= 1e-4
 
 
+@GOLDEN_GROUP
 def test_static_export_is_opset17_trt_parseable_and_self_contained(golden_export):
     _, path, report = golden_export
     m = onnx.load(str(path))
@@ -141,6 +147,7 @@ def dynamic_export(tmp_path_factory):
     return ckpt, out, json.loads(rep.read_text())
 
 
+@DYNAMIC_GROUP
 def test_dynamic_batch_export_matches_jax(dynamic_export):
     from borejax import checkpoint
 
@@ -169,6 +176,7 @@ def test_dynamic_batch_export_matches_jax(dynamic_export):
     assert report["dynamic_batch"] and report["parity"]["max_rel"] <= 1e-4
 
 
+@DYNAMIC_GROUP
 def test_fp16_copy_keeps_float32_io_and_reports_error(dynamic_export):
     _, path, report = dynamic_export
     p16 = path.with_name(path.stem + "_fp16.onnx")
@@ -185,6 +193,7 @@ def test_fp16_copy_keeps_float32_io_and_reports_error(dynamic_export):
     assert p16.stat().st_size < 0.6 * path.stat().st_size
 
 
+@DYNAMIC_GROUP
 def test_cli_rejects_bad_arguments_and_writes_nothing(dynamic_export, tmp_path, capsys):
     ckpt = dynamic_export[0]
     main = _export_cli()

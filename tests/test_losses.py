@@ -452,6 +452,11 @@ def _total_value_and_grad(weights):
     return jax.jit(jax.value_and_grad(f, argnums=(0, 1, 2, 3), has_aux=True))
 
 
+# The jitted total loss is compiled once per xdist worker: its tests stay on one worker
+# (pyproject's --dist loadgroup), else a second worker compiles it again.
+TOTAL_GROUP = pytest.mark.xdist_group("losses_total")
+
+
 @pytest.fixture(scope="module")
 def total_fn():
     return _total_value_and_grad(ALL_ON)
@@ -466,6 +471,7 @@ def _all_finite(tree):
     return all(np.isfinite(np.asarray(x)).all() for x in jax.tree_util.tree_leaves(tree))
 
 
+@TOTAL_GROUP
 def test_total_loss_terms_and_gradients(total_fn):
     (loss, aux), grads = _call_total(total_fn, _total_inputs())
     assert set(aux) == set(L.AUX_KEYS)
@@ -521,6 +527,7 @@ def test_loss_weights_from_mapping_and_input_errors():
 # ------------------------------------------------------------------------------------ NaN safety
 
 
+@TOTAL_GROUP
 @pytest.mark.parametrize("depth_value", [1 / 10.01, 100.0, "mixed"])
 def test_no_nan_at_network_depth_extremes(total_fn, depth_value):
     inputs = list(_total_inputs(depth_value=None if depth_value == "mixed" else depth_value))
@@ -532,6 +539,7 @@ def test_no_nan_at_network_depth_extremes(total_fn, depth_value):
     assert _all_finite((loss, aux)) and _all_finite(grads)
 
 
+@TOTAL_GROUP
 def test_no_nan_for_empty_mask_and_constant_pseudo_depth(total_fn):
     img, refs, depth, ref_depths, poses, poses_inv, K, pseudo, feats, teacher = _total_inputs()
     black = jnp.zeros_like(img)  # no pixel passes the colour-validity test: empty mask
@@ -589,6 +597,7 @@ def test_shape_mismatches_raise_value_errors_naming_both_shapes():
 # ----------------------------------------------------------------------------------- compilation
 
 
+@TOTAL_GROUP
 def test_second_call_with_new_values_does_not_recompile(total_fn):
     _call_total(total_fn, _total_inputs(seed=1))  # compiled already by earlier tests or here
     size = total_fn._cache_size()

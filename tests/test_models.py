@@ -21,6 +21,10 @@ from borejax.models import (
 from borejax.models import layers
 from borejax.models.posenet import PoseDecoder, ResnetEncoder
 
+# A module fixture is built once per xdist worker: the tests sharing a compiled run stay on one
+# worker (pyproject's --dist loadgroup), else a second worker compiles it again.
+GOLDEN_RUN_GROUP = pytest.mark.xdist_group("models_golden_depthnet")
+SMALL_RUN_GROUP = pytest.mark.xdist_group("models_small_depthnet")
 UNUSED_DECODER_PARAMS = 284_904  # decoder.globalattentions.4: built by the official code, never used
 
 
@@ -67,6 +71,7 @@ def depth_run(depth_golden, depth_vars):
     return [np.asarray(f) for f in features], np.asarray(logits)
 
 
+@GOLDEN_RUN_GROUP
 @pytest.mark.parametrize("i", range(5))
 def test_encoder_feature_parity(depth_golden, depth_run, i):
     features, _ = depth_run
@@ -75,6 +80,7 @@ def test_encoder_feature_parity(depth_golden, depth_run, i):
     assert rel_err(features[i], ref) <= 1e-4
 
 
+@GOLDEN_RUN_GROUP
 def test_depthnet_logits_and_depth_parity(depth_golden, depth_run):
     _, logits = depth_run
     assert rel_err(logits, nhwc(depth_golden["disp_logits"])) <= 1e-3
@@ -175,6 +181,7 @@ def small_depthnet_run(small_depthnet):
     return jax.jit(run)(variables, x)
 
 
+@SMALL_RUN_GROUP
 def test_depthnet_call_matches_encode_decode(small_depthnet_run):
     depth, features, logits, _, _ = small_depthnet_run
     np.testing.assert_allclose(depth, depth_from_logits(logits), rtol=1e-6)
@@ -182,6 +189,7 @@ def test_depthnet_call_matches_encode_decode(small_depthnet_run):
     assert float(depth.min()) > 1 / 10.01 and float(depth.max()) < 100
 
 
+@SMALL_RUN_GROUP
 def test_batchnorm_train_mode_updates_batch_stats(small_depthnet, small_depthnet_run):
     x, variables = small_depthnet
     depth_eval, _, _, depth_train, updates = small_depthnet_run
