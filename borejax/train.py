@@ -43,7 +43,7 @@ from jax.sharding import NamedSharding, PartitionSpec as P
 from tqdm import tqdm
 
 from borejax import checkpoint as bj_checkpoint
-from borejax import hostmem, losses, metrics, steps
+from borejax import hostmem, losses, steps
 from borejax.models import MPViT, DepthNet, PoseNet, SegNet, encoder_config, init_variables
 from borejax.models.mpvit import ENCODER_CONFIGS
 
@@ -653,6 +653,10 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
     if config.model.teacher_checkpoint and "stage2" in stages:
         given_teacher = _teacher_vars(config, workdir)  # a wrong one fails here, not after stage 1
         print(f"teacher: not trained; stage 2 uses {config.model.teacher_checkpoint}", flush=True)
+    if (config.model.init_depth or config.model.init_pose) and any(
+            s in stages and not (workdir / s / "done.json").exists() for s in ("stage1", "stage2")):
+        # Loaded again by the depth stage; a wrong one fails here, not after the teacher stage.
+        init_depth_pose(config, config.seed + 10, config.data.height, config.data.width)
     print(f"malloc: {hostmem.allocator()} (borejax/hostmem.py)", flush=True)
     mesh = make_mesh()
     logger = Logger(workdir)

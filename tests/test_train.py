@@ -332,6 +332,26 @@ def test_video_data_trains_with_photometric_validation_and_a_given_teacher(smoke
     assert (wd / "export" / "depthnet").is_dir() and (wd / "curves.png").stat().st_size > 1000
 
 
+@SMOKE_GROUP
+def test_wrong_init_checkpoint_fails_before_anything_trains(shared, tmp_path, capsys):
+    """A model.init_depth that cannot start DepthNet stops the run before the teacher stage, as a
+    wrong teacher_checkpoint does, not once stage 1 starts."""
+    import jax
+    import jax.numpy as jnp
+
+    from borejax import checkpoint, train
+    from borejax.models import SegNet, init_variables
+
+    x = jax.ShapeDtypeStruct((1, 64, 64, 3), jnp.float32)
+    seg = init_variables(SegNet(num_classes=7, encoder="mpvit_tiny"), 3, x, train=False)
+    seg_dir = checkpoint.save_variables(tmp_path / "seg", seg, {"model": "segnet", "encoder": "mpvit_tiny"})
+    wd = tmp_path / "run"
+    assert train.main(["--config", SMOKE, "--workdir", str(wd), f"--config.model.init_depth={seg_dir}"]) == 2
+    err = capsys.readouterr().err
+    assert str(seg_dir) in err and "--config.model.teacher_encoder=mpvit_micro" in err
+    assert not (wd / "teacher").exists()
+
+
 def test_teacher_checkpoint_is_a_segnet_or_its_encoder(tmp_path):
     """model.teacher_checkpoint takes the teacher stage's SegNet or an encoder alone (what
     tools/convert_checkpoint.py --model segnet_encoder writes); stage 2 gets the encoder either
