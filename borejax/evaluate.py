@@ -294,4 +294,8 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
+    # The command line only: a program calling main() keeps its own JAX settings.
+    from borejax.jaxcache import enable_compilation_cache
+
+    enable_compilation_cache()
     sys.exit(main())

@@ -44,6 +44,7 @@ from tqdm import tqdm
 
 from borejax import checkpoint as bj_checkpoint
 from borejax import hostmem, losses, steps
+from borejax.jaxcache import enable_compilation_cache
 from borejax.models import MPViT, DepthNet, PoseNet, SegNet, encoder_config, init_variables
 from borejax.models.mpvit import ENCODER_CONFIGS
 
@@ -60,17 +61,6 @@ class TrainingError(RuntimeError):
 
 # --------------------------------------------------------------------------------------------
 # setup
-
-def enable_compilation_cache(path: str | os.PathLike | None = None) -> pathlib.Path:
-    """Persistent XLA cache: a resumed or repeated run skips most of the compile time."""
-    cache = pathlib.Path(path or os.environ.get("BOREJAX_JAX_CACHE",
-                                                pathlib.Path.home() / ".cache" / "borejax" / "jax"))
-    cache.mkdir(parents=True, exist_ok=True)
-    jax.config.update("jax_compilation_cache_dir", str(cache))
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
-    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
-    return cache
-
 
 def maybe_initialize_distributed() -> None:
     """Multi-host: each process is started by the user with BOREJAX_COORDINATOR (host:port),

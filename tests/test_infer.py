@@ -237,3 +237,32 @@ def test_png16_saturates_and_zeroes_non_finite():
 def test_checkpoint_metadata_roundtrip(setup):
     meta = json.loads((setup["ckpt"] / "borejax.json").read_text())
     assert meta["model"] == "depthnet"
+
+
+def test_command_line_keeps_the_compiled_forward_in_the_cache(setup, tmp_path):
+    """`python -m borejax.infer` stores its compiled forward in BOREJAX_JAX_CACHE; run again, it
+    loads it (the cache unchanged) and writes the same depth."""
+    import os
+    import subprocess
+    import sys
+
+    cache = tmp_path / "cache"
+    env = {**os.environ, "BOREJAX_JAX_CACHE": str(cache),
+           "PYTHONPATH": str(pathlib.Path(__file__).resolve().parents[1]) + os.pathsep + os.environ.get("PYTHONPATH", "")}
+
+    def run(out: pathlib.Path) -> bytes:
+        cmd = [sys.executable, "-m", "borejax.infer", "--checkpoint", str(setup["ckpt"]), "--input",
+               str(setup["imgs"] / "im0.png"), "--output", str(out), "--height", str(H), "--width", str(W),
+               "--no-progress"]
+        res = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
+        assert res.returncode == 0, res.stderr[-2000:]
+        return (out / "im0_depth.npy").read_bytes()
+
+    def entries() -> dict:
+        return {p.name: (p.stat().st_size, p.stat().st_mtime_ns) for p in cache.iterdir()}
+
+    first = run(tmp_path / "a")
+    stored = entries()
+    assert any(name.startswith("jit_apply") for name in stored), stored
+    assert run(tmp_path / "b") == first
+    assert entries() == stored
