@@ -7,7 +7,10 @@ One random-weight DepthNet checkpoint and one compiled forward (64x96, batch 2) 
 from __future__ import annotations
 
 import json
+import os
 import pathlib
+import subprocess
+import sys
 
 import cv2
 import jax
@@ -242,10 +245,6 @@ def test_checkpoint_metadata_roundtrip(setup):
 def test_command_line_keeps_the_compiled_forward_in_the_cache(setup, tmp_path):
     """`python -m borejax.infer` stores its compiled forward in BOREJAX_JAX_CACHE; run again, it
     loads it (the cache unchanged) and writes the same depth."""
-    import os
-    import subprocess
-    import sys
-
     cache = tmp_path / "cache"
     env = {**os.environ, "BOREJAX_JAX_CACHE": str(cache),
            "PYTHONPATH": str(pathlib.Path(__file__).resolve().parents[1]) + os.pathsep + os.environ.get("PYTHONPATH", "")}
