@@ -403,6 +403,28 @@ def test_max_pool_vjp_matches_autodiff(size):
     np.testing.assert_allclose(jnp.sum(g_new), jnp.sum(w), rtol=1e-5)
 
 
+def test_max_pool_vjp_under_jit_after_a_fused_batch_norm():
+    """The PoseNet stem (conv, training-mode BN, ReLU, pool) differentiated under jit, where XLA
+    fuses BN + ReLU into the pool's forward and its backward separately and the two copies round
+    differently: the stem's gradient still equals autodiff through nn.max_pool. (A backward that
+    found each window's winner by `tap == forward output` dropped a third of it here.)"""
+    x = jax.random.normal(jax.random.PRNGKey(0), (2, 32, 48, 6))
+    k = 0.1 * jax.random.normal(jax.random.PRNGKey(1), (7, 7, 6, 16))
+    w = jax.random.normal(jax.random.PRNGKey(2), (2, 8, 12, 16))
+
+    def stem(k, pool):
+        y = jax.lax.conv_general_dilated(x, k, (2, 2), ((3, 3), (3, 3)), dimension_numbers=("NHWC", "HWIO", "NHWC"))
+        y, _, _ = layers.batch_norm_train(y, jnp.ones(16), jnp.zeros(16), 1e-5)
+        return jnp.sum(pool(jax.nn.relu(y)) * w)
+
+    def ref(a):
+        return nn.max_pool(a, (3, 3), strides=(2, 2), padding=((1, 1), (1, 1)))
+
+    grad = jax.jit(jax.grad(stem), static_argnums=1)
+    g_new, g_ref = grad(k, layers.max_pool3x3_s2), grad(k, ref)
+    np.testing.assert_allclose(g_new, g_ref, rtol=1e-4, atol=1e-5 * float(jnp.max(jnp.abs(g_ref))))
+
+
 def test_materialized_is_exact():
     """The identity matmul that makes XLA store the depthwise cotangent returns it unchanged,
     over a wide range of magnitudes (a matmul that rounded or flushed would differ)."""

@@ -239,24 +239,29 @@ def max_pool3x3_s2(x: jax.Array) -> jax.Array:
 
 
 def _max_pool_fwd(x):
-    y = max_pool3x3_s2(x)
-    return y, (x, y)
+    return max_pool3x3_s2(x), x
 
 
-def _max_pool_bwd(res, dy):
-    x, y = res
+def _max_pool_bwd(x, dy):
+    # The winner of each window is found here from x alone, by a running strict `>` over the taps:
+    # comparing the taps with the forward's output instead (`tap == y`) lost the cotangent of
+    # windows where no tap matched, which happened under jit because XLA fuses the producer of x
+    # (BN + ReLU) into the forward's reduce-window and into these slices separately and the two
+    # copies round differently (a third of the PoseNet stem's gradient at 64x96).
     xp = jax.lax.pad(x, jnp.array(-jnp.inf, x.dtype), ((0, 0, 0), (1, 1, 0), (1, 1, 0), (0, 0, 0)))
-    h_out, w_out, hp, wp = y.shape[1], y.shape[2], xp.shape[1], xp.shape[2]
-    taken = jnp.zeros(y.shape, bool)
+    h_out, w_out, hp, wp = dy.shape[1], dy.shape[2], xp.shape[1], xp.shape[2]
+    best, winner = _taps(xp, 0, 0, 2, h_out, w_out), jnp.zeros(dy.shape, jnp.int8)
+    for t in range(1, 9):
+        tap = _taps(xp, t // 3, t % 3, 2, h_out, w_out)
+        better = tap > best  # strict: a tie stays with the first maximum in raster order
+        best, winner = jnp.where(better, tap, best), jnp.where(better, jnp.int8(t), winner)
     dxp = None
-    for i in range(3):
-        for j in range(3):
-            hit = (_taps(xp, i, j, 2, h_out, w_out) == y) & ~taken
-            taken = taken | hit
-            # Interior padding 1 puts output (a, b)'s share at padded input (i + 2a, j + 2b).
-            part = jax.lax.pad(jnp.where(hit, dy, jnp.zeros((), dy.dtype)), jnp.zeros((), dy.dtype), (
-                (0, 0, 0), (i, hp - i - 2 * h_out + 1, 1), (j, wp - j - 2 * w_out + 1, 1), (0, 0, 0)))
-            dxp = part if dxp is None else dxp + part
+    for t in range(9):
+        i, j = divmod(t, 3)
+        # Interior padding 1 puts output (a, b)'s share at padded input (i + 2a, j + 2b).
+        part = jax.lax.pad(jnp.where(winner == t, dy, jnp.zeros((), dy.dtype)), jnp.zeros((), dy.dtype), (
+            (0, 0, 0), (i, hp - i - 2 * h_out + 1, 1), (j, wp - j - 2 * w_out + 1, 1), (0, 0, 0)))
+        dxp = part if dxp is None else dxp + part
     return (dxp[:, 1:-1, 1:-1, :],)
 
 
