@@ -36,6 +36,7 @@ SECTIONS = {
     "hostmem": "benchlib.hostmem",
     "profile": "benchlib.profile",
     "pose": "benchlib.pose",
+    "torch": "benchlib.torch_step",
 }
 
 
