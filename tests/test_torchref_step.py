@@ -56,14 +56,13 @@ def _vanishing_floor(grads: dict) -> dict:
 def _grads_to_borejax(net: torch.nn.Module, model: str) -> dict:
     """The gradients of `net`'s parameters, laid out as borejax params (buffers fill the rest)."""
     sd = net.state_dict(keep_vars=True)
-    values = {k: (v.grad if isinstance(v, torch.nn.Parameter) and v.grad is not None else torch.zeros_like(v))
-              if isinstance(v, torch.nn.Parameter) else v for k, v in sd.items()}
+    values = {k: (v.grad if v.grad is not None else torch.zeros_like(v)) if isinstance(v, torch.nn.Parameter) else v
+              for k, v in sd.items()}
     return _to_borejax(values, model)["params"]
 
 
 @pytest.fixture(scope="module")
 def both_steps():
-    torch.manual_seed(0)
     step, data = torch_step.build(H, W, B, refs=R, seed=0, lr=LR)
     _randomise_bn(step.depth_net, step.pose_net, step.teacher)
     dv = _to_borejax(step.depth_net.state_dict(), "depthnet")
@@ -89,8 +88,9 @@ def both_steps():
     torch_metrics = step(data)
     torch_grads = {"depth": _grads_to_borejax(step.depth_net, "depthnet"),
                    "pose": _grads_to_borejax(step.pose_net, "posenet")}
-    torch_after = {"depth": _to_borejax(step.depth_net.state_dict(), "depthnet"),
-                   "pose": _to_borejax(step.pose_net.state_dict(), "posenet")}
+    after = {"depth": _to_borejax(step.depth_net.state_dict(), "depthnet"),
+             "pose": _to_borejax(step.pose_net.state_dict(), "posenet")}
+    torch_after = {kind: {net: v[kind] for net, v in after.items()} for kind in ("params", "batch_stats")}
     # optax's first Adam moment after one step is (1 - b1)·g: borejax's gradient.
     jax_grads = jax.tree_util.tree_map(lambda m: m / (1 - _Cfg.optim.b1), new_state.opt_state.inner_state[0].mu)
     return {"jax": jax_metrics, "torch": torch_metrics, "params0": params, "stats0": stats, "jax_state": new_state,
@@ -131,9 +131,7 @@ def test_same_adam_update_and_batch_statistics(both_steps):
     before = _flat(both_steps["params0"])
     j_after = _flat(both_steps["jax_state"].params)
     g = _flat(both_steps["jax_grads"])
-    t_after = {}
-    for net in ("depth", "pose"):
-        t_after.update({f"{net}/{k}": v for k, v in _flat(both_steps["torch_after"][net]["params"]).items()})
+    t_after = _flat(both_steps["torch_after"]["params"])
     checked = 0
     for k, w in before.items():
         # Where the gradient is clearly non-zero and well above Adam's eps (1e-8), the first step
@@ -147,9 +145,7 @@ def test_same_adam_update_and_batch_statistics(both_steps):
         checked += clear.sum()
     assert checked > 0.5 * sum(v.size for v in before.values())
     j_stats = _flat(both_steps["jax_state"].batch_stats)
-    t_stats = {}
-    for net in ("depth", "pose"):
-        t_stats.update({f"{net}/{k}": v for k, v in _flat(both_steps["torch_after"][net]["batch_stats"]).items()})
+    t_stats = _flat(both_steps["torch_after"]["batch_stats"])
     old = _flat(both_steps["stats0"])
     assert j_stats.keys() == t_stats.keys() == old.keys()
     for k in j_stats:
