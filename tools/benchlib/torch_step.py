@@ -3,6 +3,7 @@ networks, the same losses and Adam) against borejax's jitted step, on this machi
 
   python tools/bench.py torch                       # 256x320 and 128x160, batch 4, 3 frames
   python tools/bench.py torch --sizes 128x160 --rounds 2 --iters 3
+  python tools/bench.py torch --torch-malloc both   # PyTorch under glibc's malloc and under jemalloc
 
 Each measurement is a fresh subprocess; per round and size, borejax's step (the `train`
 section's measurement) and then PyTorch's, so the two alternate and a drift of the host's speed
@@ -44,6 +45,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--rounds", type=int, default=1, help="borejax/PyTorch pairs per size (default: 1)")
     parser.add_argument("--only", choices=("both", "torch"), default="both",
                         help="'torch': PyTorch's rows only (default: both)")
+    parser.add_argument("--torch-malloc", choices=("glibc", "jemalloc", "both"), default="glibc",
+                        help="PyTorch's malloc: glibc's (how PyTorch runs unless its user preloads another), "
+                             "jemalloc (as borejax runs), or a row for each (default: glibc)")
     parser.add_argument("--one", default=None, help=argparse.SUPPRESS)  # internal: one PyTorch measurement
 
 
@@ -65,7 +69,7 @@ def measure(size: str, batch: int, iters: int) -> dict:
         m = step(data)
         times.append(time.perf_counter() - t0)
     med = float(np.median(times))
-    return {"size": size, "batch": batch, "impl": f"PyTorch {torch.__version__} (eager)",
+    return {"size": size, "batch": batch, "impl": f"PyTorch {torch.__version__} (eager, {hostmem.allocator()})",
             "median_s": round(med, 3), "min_s": round(min(times), 3), "images_per_s": round(batch / med, 2),
             "iters": iters, "first_s": round(first, 1),
             "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
@@ -102,13 +106,18 @@ def run(args) -> dict:
                     row = {k: row[k] for k in ("size", "batch", "median_s", "min_s", "images_per_s", "iters",
                                                "peak_rss_mb", "loss")}
                     pair["borejax"] = row | {"impl": "borejax (jit)", "first_s": None, "threads": None}
-            # PyTorch keeps glibc malloc: its caching is its own, and that is how users run it.
-            row = _subprocess([sys.executable, bench, "torch", "--one", size, "--batch", str(args.batch),
-                               "--iters", str(iters)], dict(os.environ), f"PyTorch {size}")
-            if row is not None:
-                pair["torch"] = row
-            if "borejax" in pair and "torch" in pair:
-                pair["torch"]["speedup"] = round(pair["torch"]["median_s"] / pair["borejax"]["median_s"], 2)
+            mallocs = ("glibc", "jemalloc") if args.torch_malloc == "both" else (args.torch_malloc,)
+            for malloc in mallocs:
+                if malloc == "jemalloc":
+                    env = hostmem.restart_environ(dict(os.environ)) or dict(os.environ)
+                else:  # glibc: no preload of another malloc, whatever this process has
+                    env = {k: v for k, v in os.environ.items() if k not in ("LD_PRELOAD", "MALLOC_CONF")}
+                row = _subprocess([sys.executable, bench, "torch", "--one", size, "--batch", str(args.batch),
+                                   "--iters", str(iters)], env, f"PyTorch {size} ({malloc})")
+                if row is not None:
+                    if "borejax" in pair:
+                        row["speedup"] = round(row["median_s"] / pair["borejax"]["median_s"], 2)
+                    pair["torch " + malloc] = row
             for row in pair.values():
                 rows.append({"round": rnd, **row})
     notes = ["Each row is a fresh process. borejax's row is the `train` section's measurement (its first, "
@@ -116,6 +125,8 @@ def run(args) -> dict:
              "is reported apart and not in the median.",
              "The PyTorch step (borejax/torchref/step.py) is checked against borejax's by "
              "tests/test_torchref_step.py: same loss, gradient norm and Adam update from the same weights.",
+             "PyTorch runs under glibc's malloc unless --torch-malloc says otherwise; borejax's step under "
+             "jemalloc when the system has it, as `python -m borejax.train` runs (borejax/hostmem.py).",
              "PyTorch reference quoted by issue 6 for this machine kind: about 10.5 s/step at 256x320 and "
              "3.1 s/step at 128x160, batch 4."]
     return {"rows": rows, "columns": COLUMNS, "notes": notes}
