@@ -94,26 +94,25 @@ def run(args) -> dict:
     iters = 1 if args.quick else args.iters
     sizes = ["64x96"] if args.quick else args.sizes.split(",")
     bench = os.path.join(os.path.dirname(os.path.dirname(__file__)), "bench.py")
+    # jemalloc as `python -m borejax.train` runs; glibc: no other malloc preloaded, whatever this process has.
+    jemalloc_env = hostmem.restart_environ(dict(os.environ)) or dict(os.environ)
+    envs = {"jemalloc": jemalloc_env,
+            "glibc": {k: v for k, v in os.environ.items() if k not in ("LD_PRELOAD", "MALLOC_CONF")}}
+    mallocs = ("glibc", "jemalloc") if args.torch_malloc == "both" else (args.torch_malloc,)
     rows = []
     for rnd in range(1, args.rounds + 1):
         for size in sizes:
             pair = {}
             if args.only == "both":
-                env = hostmem.restart_environ(dict(os.environ)) or dict(os.environ)  # as `python -m borejax.train` runs
                 row = _subprocess([sys.executable, bench, "train", "--one", size, "--batch", str(args.batch),
-                                   "--iters", str(iters)], env, f"borejax {size}")
+                                   "--iters", str(iters)], jemalloc_env, f"borejax {size}")
                 if row is not None:
                     row = {k: row[k] for k in ("size", "batch", "median_s", "min_s", "images_per_s", "iters",
                                                "peak_rss_mb", "loss")}
                     pair["borejax"] = row | {"impl": "borejax (jit)", "first_s": None, "threads": None}
-            mallocs = ("glibc", "jemalloc") if args.torch_malloc == "both" else (args.torch_malloc,)
             for malloc in mallocs:
-                if malloc == "jemalloc":
-                    env = hostmem.restart_environ(dict(os.environ)) or dict(os.environ)
-                else:  # glibc: no preload of another malloc, whatever this process has
-                    env = {k: v for k, v in os.environ.items() if k not in ("LD_PRELOAD", "MALLOC_CONF")}
                 row = _subprocess([sys.executable, bench, "torch", "--one", size, "--batch", str(args.batch),
-                                   "--iters", str(iters)], env, f"PyTorch {size} ({malloc})")
+                                   "--iters", str(iters)], envs[malloc], f"PyTorch {size} ({malloc})")
                 if row is not None:
                     if "borejax" in pair:
                         row["speedup"] = round(row["median_s"] / pair["borejax"]["median_s"], 2)
