@@ -87,6 +87,15 @@ def _subprocess(cmd: list[str], env: dict, what: str) -> dict | None:
     return json.loads(line[-1][len("RESULT "):])
 
 
+def malloc_environments(environ, jemalloc: str | None | bool = True) -> dict[str, dict]:
+    """The subprocess environments by malloc name. "jemalloc": as `python -m borejax.train` runs
+    (hostmem.restart_environ; `jemalloc` as there). "glibc": no other malloc preloaded, the rest of
+    `environ` (glibc's tunables included) as it is."""
+    environ = dict(environ)
+    return {"jemalloc": hostmem.restart_environ(environ, jemalloc=jemalloc) or environ,
+            "glibc": {k: v for k, v in environ.items() if k not in ("LD_PRELOAD", "MALLOC_CONF")}}
+
+
 def run(args) -> dict:
     if args.one:
         print("RESULT " + json.dumps(measure(args.one, args.batch, args.iters)), flush=True)
@@ -94,10 +103,8 @@ def run(args) -> dict:
     iters = 1 if args.quick else args.iters
     sizes = ["64x96"] if args.quick else args.sizes.split(",")
     bench = os.path.join(os.path.dirname(os.path.dirname(__file__)), "bench.py")
-    # jemalloc as `python -m borejax.train` runs; glibc: no other malloc preloaded, whatever this process has.
-    jemalloc_env = hostmem.restart_environ(dict(os.environ)) or dict(os.environ)
-    envs = {"jemalloc": jemalloc_env,
-            "glibc": {k: v for k, v in os.environ.items() if k not in ("LD_PRELOAD", "MALLOC_CONF")}}
+    envs = malloc_environments(os.environ)
+    jemalloc_env = envs["jemalloc"]
     mallocs = ("glibc", "jemalloc") if args.torch_malloc == "both" else (args.torch_malloc,)
     rows = []
     for rnd in range(1, args.rounds + 1):
