@@ -89,8 +89,8 @@ def _subprocess(cmd: list[str], env: dict, what: str) -> dict | None:
 
 def malloc_environments(environ, jemalloc: str | None | bool = True) -> dict[str, dict]:
     """The subprocess environments by malloc name. "jemalloc": as `python -m borejax.train` runs
-    (hostmem.restart_environ; `jemalloc` as there). "glibc": no other malloc preloaded, the rest of
-    `environ` (glibc's tunables included) as it is."""
+    (hostmem.restart_environ; `jemalloc` as there). "glibc": `environ` without LD_PRELOAD and
+    MALLOC_CONF, so nothing is preloaded; glibc's own tunables stay as they are."""
     environ = dict(environ)
     return {"jemalloc": hostmem.restart_environ(environ, jemalloc=jemalloc) or environ,
             "glibc": {k: v for k, v in environ.items() if k not in ("LD_PRELOAD", "MALLOC_CONF")}}
