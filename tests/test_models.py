@@ -313,9 +313,10 @@ def test_dense_vjp_matches_autodiff(make):
 
 @pytest.mark.parametrize("shape", [(3, 6, 10, 5), (2, 4, 7, 3), (16, 8)], ids=["groups-5", "groups-7", "2d"])
 def test_batch_norm_train_matches_flax(shape):
-    """`BatchNormTrain` (what training uses on the CPU) against nn.BatchNorm: same variables,
-    output, running-statistics update and gradients of params and input; and the VJP of the
-    returned statistics against autodiff of the same formulas."""
+    """`BatchNormTrain` (what training uses) against nn.BatchNorm: same variables, output,
+    running mean and gradients of params and input, and PyTorch's running variance (the unbiased
+    batch variance); the same on the plain-sum path off the CPU's; and the VJP of the returned
+    statistics against autodiff of the same formulas."""
     rng = np.random.default_rng(0)
     x = jnp.asarray(rng.normal(size=shape).astype(np.float32) * 2 + 1)
     w = jnp.asarray(rng.normal(size=shape).astype(np.float32))
@@ -332,13 +333,20 @@ def test_batch_norm_train_matches_flax(shape):
         return jax.grad(loss, (0, 1), has_aux=True)(v["params"], x)
 
     (gp_r, gx_r), (y_r, u_r) = run(ref)
-    (gp_n, gx_n), (y_n, u_n) = run(new)
-    np.testing.assert_allclose(y_n, y_r, atol=2e-6)
-    for a, b in zip(jax.tree.leaves(u_n), jax.tree.leaves(u_r)):
-        np.testing.assert_allclose(a, b, atol=1e-6)
-    np.testing.assert_allclose(gx_n, gx_r, rtol=1e-5, atol=1e-5)
-    for a, b in zip(jax.tree.leaves(gp_n), jax.tree.leaves(gp_r)):
-        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5)
+    n = x.size // shape[-1]
+    m, old = layers.BN_MOMENTUM, v["batch_stats"]["var"]
+    # flax's new term is (1 - m)·σ²; PyTorch's (1 - m)·σ²·n/(n - 1).
+    torch_var = m * old + (u_r["batch_stats"]["var"] - m * old) * (n / (n - 1))
+    assert np.min(np.abs(torch_var - u_r["batch_stats"]["var"])) > 1e-3  # the two differ here
+    with layers.depthwise_impl("conv"):
+        plain = run(new)
+    for (gp_n, gx_n), (y_n, u_n) in (run(new), plain):
+        np.testing.assert_allclose(y_n, y_r, atol=2e-6)
+        np.testing.assert_allclose(u_n["batch_stats"]["mean"], u_r["batch_stats"]["mean"], atol=1e-6)
+        np.testing.assert_allclose(u_n["batch_stats"]["var"], torch_var, rtol=1e-6, atol=1e-6)
+        np.testing.assert_allclose(gx_n, gx_r, rtol=1e-5, atol=1e-5)
+        for a, b in zip(jax.tree.leaves(gp_n), jax.tree.leaves(gp_r)):
+            np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5)
 
     def stats_loss(bn):
         def f(x):

@@ -149,15 +149,6 @@ def test_same_adam_update_and_batch_statistics(both_steps):
     old = _flat(both_steps["stats0"])
     assert j_stats.keys() == t_stats.keys() == old.keys()
     for k in j_stats:
-        if k.endswith("/mean"):
-            np.testing.assert_allclose(t_stats[k], j_stats[k], rtol=1e-4, atol=1e-6, err_msg=k)
-            continue
-        # Running variance: PyTorch folds in the unbiased batch variance, n/(n-1) times the biased
-        # one that borejax (as flax) uses, n being the rows the layer normalises over: the two
-        # new terms differ by that one factor in every channel.
-        ratio = (t_stats[k] - 0.9 * old[k]) / (j_stats[k] - 0.9 * old[k])
-        med = float(np.median(ratio))
-        assert 1.0 < med < 1.5, (k, med)
-        n = round(med / (med - 1))
-        np.testing.assert_allclose(med, n / (n - 1), rtol=1e-4, err_msg=k)
-        np.testing.assert_allclose(ratio, med, rtol=1e-3, err_msg=k)
+        # Running variances too: both fold in the unbiased batch variance (layers.BatchNormTrain).
+        np.testing.assert_allclose(t_stats[k], j_stats[k], rtol=1e-4, atol=1e-6, err_msg=k)
+        assert not np.allclose(j_stats[k], old[k], rtol=1e-4, atol=1e-6), k  # the step moved it

@@ -477,16 +477,21 @@ def conv(features: int, kernel_size: int = 1, *, stride: int = 1, padding: int |
 
 
 def batch_norm(train: bool, name: str | None = None) -> nn.Module:
-    """BatchNorm2d (PyTorch's momentum and eps). Training on the CPU uses `BatchNormTrain` (same
-    variables, batch statistics and gradients as column sums); inference and the export path
-    stay nn.BatchNorm, which jax2onnx writes as one BatchNormalization node."""
-    if train and use_shifted():
+    """BatchNorm2d (PyTorch's momentum, eps and running-variance update). Training uses
+    `BatchNormTrain`; inference and the export path use nn.BatchNorm on the running statistics
+    (the same variables), which jax2onnx writes as one BatchNormalization node."""
+    if train:
         return BatchNormTrain(momentum=BN_MOMENTUM, epsilon=BN_EPS, name=name)
-    return nn.BatchNorm(use_running_average=not train, momentum=BN_MOMENTUM, epsilon=BN_EPS, name=name)
+    return nn.BatchNorm(use_running_average=True, momentum=BN_MOMENTUM, epsilon=BN_EPS, name=name)
+
+
+def _sum_rows_any(t: jax.Array) -> jax.Array:
+    # The column-sum matmul is for XLA:CPU's slow major-axis reductions; elsewhere a plain sum.
+    return sum_rows(t) if use_shifted() else jnp.sum(t, axis=tuple(range(t.ndim - 1)))
 
 
 def _rows_mean(t: jax.Array) -> jax.Array:
-    return sum_rows(t) / (t.size // t.shape[-1])
+    return _sum_rows_any(t) / (t.size // t.shape[-1])
 
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(3,))
@@ -494,9 +499,9 @@ def batch_norm_train(x: jax.Array, scale: jax.Array, bias: jax.Array, eps: float
     """Training-mode BatchNorm over all axes but the last: (y, batch mean, batch variance).
 
     As nn.BatchNorm computes it (variance E[x²] - E[x]², clipped at 0, y = (x - μ)·γ/√(σ²+ε) + β),
-    but every Σ over the rows, forward and backward, is `sum_rows`: XLA:CPU lowers a reduction
-    over the major axes of an activation to a slow tree of reduce-windows, which took ~15% of
-    the stage-2 step's op time (BENCHMARKS.md)."""
+    but on the shifted path (`use_shifted`, the CPU) every Σ over the rows, forward and backward,
+    is `sum_rows`: XLA:CPU lowers a reduction over the major axes of an activation to a slow tree
+    of reduce-windows, which took ~15% of the stage-2 step's op time (BENCHMARKS.md)."""
     return _bn_fwd(x, scale, bias, eps)[0]
 
 
@@ -514,8 +519,8 @@ def _bn_bwd(eps, res, cts):
     dy, dmean, dvar = cts
     m = x.size // x.shape[-1]
     xhat = (x - mean) * rstd
-    dbias = sum_rows(dy)
-    dscale = sum_rows(dy * xhat)
+    dbias = _sum_rows_any(dy)
+    dscale = _sum_rows_any(dy * xhat)
     # d/dx of the normalised output, plus the (usually zero) cotangents of the returned statistics
     dx = (scale * rstd) * (dy - (dbias + xhat * dscale) / m) + (dmean + 2.0 * dvar * (x - mean)) / m
     return dx, dscale, dbias
@@ -525,8 +530,10 @@ batch_norm_train.defvjp(_bn_fwd, _bn_bwd)
 
 
 class BatchNormTrain(nn.Module):
-    """nn.BatchNorm in training mode (variables `scale`, `bias`; batch_stats `mean`, `var`; the
-    same running-average update), computed by `batch_norm_train`."""
+    """BatchNorm2d in training mode, computed by `batch_norm_train`: nn.BatchNorm's variables
+    (`scale`, `bias`; batch_stats `mean`, `var`) and output. The running variance takes the
+    unbiased batch variance, n/(n-1) times the one that normalises (n values per channel), as
+    PyTorch's BatchNorm2d does; nn.BatchNorm takes the biased one."""
 
     momentum: float = BN_MOMENTUM
     epsilon: float = BN_EPS
@@ -541,7 +548,8 @@ class BatchNormTrain(nn.Module):
         y, mean, var = batch_norm_train(x, scale, bias, self.epsilon)
         if not self.is_initializing():
             ra_mean.value = self.momentum * ra_mean.value + (1 - self.momentum) * mean
-            ra_var.value = self.momentum * ra_var.value + (1 - self.momentum) * var
+            n = x.size // c
+            ra_var.value = self.momentum * ra_var.value + (1 - self.momentum) * var * (n / max(n - 1, 1))
         return y
 
 
