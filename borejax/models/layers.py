@@ -218,8 +218,11 @@ shifted_depthwise.defvjp(_shifted_depthwise_fwd, _shifted_depthwise_bwd)
 
 
 def sum_rows(t: jax.Array) -> jax.Array:
-    """Σ over all axes but the last, without XLA:CPU's slow reduction over major axes: a matmul
-    with a ones vector; for NHWC arrays first Σ over groups of ≈ 8 columns inside one fusion."""
+    """Σ over all axes but the last. On the shifted path (`use_shifted`, the CPU) without
+    XLA:CPU's slow reduction over major axes: a matmul with a ones vector; for NHWC arrays first
+    Σ over groups of ≈ 8 columns inside one fusion. Elsewhere a plain sum."""
+    if not use_shifted():
+        return jnp.sum(t, axis=tuple(range(t.ndim - 1)))
     if t.ndim < 3:
         t = t.reshape(-1, t.shape[-1])
         return jnp.ones((t.shape[0],), t.dtype) @ t
@@ -485,13 +488,8 @@ def batch_norm(train: bool, name: str | None = None) -> nn.Module:
     return nn.BatchNorm(use_running_average=True, momentum=BN_MOMENTUM, epsilon=BN_EPS, name=name)
 
 
-def _sum_rows_any(t: jax.Array) -> jax.Array:
-    # The column-sum matmul is for XLA:CPU's slow major-axis reductions; elsewhere a plain sum.
-    return sum_rows(t) if use_shifted() else jnp.sum(t, axis=tuple(range(t.ndim - 1)))
-
-
 def _rows_mean(t: jax.Array) -> jax.Array:
-    return _sum_rows_any(t) / (t.size // t.shape[-1])
+    return sum_rows(t) / (t.size // t.shape[-1])
 
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(3,))
@@ -499,9 +497,9 @@ def batch_norm_train(x: jax.Array, scale: jax.Array, bias: jax.Array, eps: float
     """Training-mode BatchNorm over all axes but the last: (y, batch mean, batch variance).
 
     As nn.BatchNorm computes it (variance E[x²] - E[x]², clipped at 0, y = (x - μ)·γ/√(σ²+ε) + β),
-    but on the shifted path (`use_shifted`, the CPU) every Σ over the rows, forward and backward,
-    is `sum_rows`: XLA:CPU lowers a reduction over the major axes of an activation to a slow tree
-    of reduce-windows, which took ~15% of the stage-2 step's op time (BENCHMARKS.md)."""
+    but every Σ over the rows, forward and backward, is `sum_rows`: on the CPU, XLA lowers a
+    reduction over the major axes of an activation to a slow tree of reduce-windows, which took
+    ~15% of the stage-2 step's op time (BENCHMARKS.md)."""
     return _bn_fwd(x, scale, bias, eps)[0]
 
 
@@ -519,8 +517,8 @@ def _bn_bwd(eps, res, cts):
     dy, dmean, dvar = cts
     m = x.size // x.shape[-1]
     xhat = (x - mean) * rstd
-    dbias = _sum_rows_any(dy)
-    dscale = _sum_rows_any(dy * xhat)
+    dbias = sum_rows(dy)
+    dscale = sum_rows(dy * xhat)
     # d/dx of the normalised output, plus the (usually zero) cotangents of the returned statistics
     dx = (scale * rstd) * (dy - (dbias + xhat * dscale) / m) + (dmean + 2.0 * dvar * (x - mean)) / m
     return dx, dscale, dbias
