@@ -791,6 +791,9 @@ def main(argv=None) -> int:
     from absl import flags
     from ml_collections import config_flags
 
+    from borejax.data import check_not_starting_worker
+
+    check_not_starting_worker("borejax.train.main")  # in a data-loader worker: stop before any work
     argv = sys.argv if argv is None else [sys.argv[0]] + list(argv)
     flags_ = flags.FlagValues()
     path, rest = _split_config_arg(argv[1:])

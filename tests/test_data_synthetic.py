@@ -238,6 +238,50 @@ def test_ensure_default_dataset_cache(tmp_path, monkeypatch, capsys):
     assert not list(tmp_path.glob("**/*.partial"))  # no temporary folders left behind
 
 
+def test_stale_partial_folders_are_removed_and_a_held_lock_is_announced(tmp_path):
+    """A killed render leaves its temporary folder beside the cache: the next render (holding the
+    lock, so no other render is running) removes it, and no other folder. A second process waits
+    for the lock and says so."""
+    import fcntl
+
+    root = tmp_path / "synth"
+    stale = tmp_path / ".synth.k1ll3d_x.partial"
+    other = tmp_path / ".synth-0123456789.abcdefgh.partial"  # another dataset's (the smoke set's)
+    for d in (stale, other):
+        (d / "training").mkdir(parents=True)
+    script = ("import sys\nfrom borejax.data import synthetic as S\n"
+              f"S.ensure_default_dataset({str(root)!r}, config=S.{_TINY!r}, progress=False)\n")
+    env = dict(os.environ, PYTHONPATH=str(REPO))
+    with open(tmp_path / ".synth.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        proc = subprocess.Popen([sys.executable, "-c", script], cwd=REPO, env=env, stderr=subprocess.PIPE, text=True)
+        line = proc.stderr.readline()
+        assert "waiting for another process" in line and str(tmp_path / ".synth.lock") in line
+        assert proc.poll() is None and not root.exists()
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 0, err
+    assert (root / ".complete").is_file()
+    assert not stale.exists() and other.is_dir()
+
+
+def test_rendering_from_a_scripts_top_level_fails_instead_of_hanging(tmp_path):
+    """The spawned render workers import the calling script again; one that renders at its top
+    level (no `if __name__ == "__main__":`) used to hang for ever, its workers waiting on the
+    parent's lock or failing and being replaced. Now the run stops with the fix in its message
+    and leaves no folder behind."""
+    root = tmp_path / "synth"
+    script = tmp_path / "unguarded.py"
+    script.write_text("from borejax.data import synthetic as S\n"
+                      f"S.ensure_default_dataset({str(root)!r}, config=S.{_TINY!r}, progress=False)\n")
+    env = dict(os.environ, PYTHONPATH=str(REPO))
+    proc = subprocess.run([sys.executable, str(script)], cwd=tmp_path, env=env, capture_output=True, text=True,
+                          timeout=120)
+    assert proc.returncode != 0
+    assert 'if __name__ == "__main__":' in proc.stderr.splitlines()[-1], proc.stderr[-2000:]
+    assert "BrokenProcessPool" in proc.stderr  # the parent saw its workers die
+    assert not root.exists() and not list(tmp_path.glob(".synth.*.partial"))
+
+
 def test_cli_errors(tmp_path):
     with pytest.raises(SystemExit):
         S.main(["--output", str(tmp_path / "x"), "--frames", "2", "--no-progress"])

@@ -174,6 +174,21 @@ def test_bad_flags_and_config_files_are_named(args, message, capsys, tmp_path):
     assert not (tmp_path / "wd").exists()
 
 
+def test_main_in_a_starting_worker_process_stops_at_once(monkeypatch, tmp_path):
+    """A script that trains at its top level: each spawned data-loader worker imports it again and
+    calls main while it is still starting. main stops there, before any work, and says why (the
+    parent then reports the dead worker; the renderer's case is test_data_synthetic's)."""
+    import multiprocessing
+
+    from borejax import train
+    from borejax.data import DataError
+
+    monkeypatch.setattr(multiprocessing.current_process(), "_inheriting", True, raising=False)
+    with pytest.raises(DataError, match=r'borejax\.train\.main .*if __name__ == "__main__":'):
+        train.main(["--config", SMOKE, "--workdir", str(tmp_path / "w")])
+    assert not (tmp_path / "w").exists()
+
+
 def test_broken_config_file_is_named(tmp_path, capsys):
     from borejax import train
 

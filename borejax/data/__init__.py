@@ -17,6 +17,17 @@ class DataError(ValueError):
     """Bad or missing input data; the message names the file and what was expected."""
 
 
+def check_not_starting_worker(what: str) -> None:
+    """Raise in a spawned worker process (the renderer's, the loader's) that is still importing
+    its parent's script: a script that calls `what` at its top level, where the worker would run
+    it again instead of starting (and, waiting on its parent's lock, hang)."""
+    import multiprocessing
+
+    if getattr(multiprocessing.current_process(), "_inheriting", False):  # what multiprocessing itself checks
+        raise DataError(f"{what} was called at a script's top level: the spawned worker processes import that "
+                        "script again. Call it under `if __name__ == \"__main__\":`")
+
+
 _LAZY = {
     "ensure_default_dataset": "borejax.data.synthetic",
     "SyntheticConfig": "borejax.data.synthetic",

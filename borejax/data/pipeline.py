@@ -171,7 +171,9 @@ class TrainLoader:
                                     f"{self.num_workers} worker processes (stalled reading {self.root}?)") from None
                 except BrokenProcessPool as e:
                     raise DataError(f"data loader: a worker process died while loading batch {step} from "
-                                    f"{self.root} (killed for memory? try fewer workers)") from e
+                                    f"{self.root} (killed for memory? try fewer workers; or a script that trains "
+                                    "at its top level instead of under `if __name__ == \"__main__\":`, "
+                                    "see the worker's error above)") from e
                 yield batch
         finally:
             # Stop the workers rather than wait for them: one may be the stalled one.

@@ -50,12 +50,16 @@ import math
 import multiprocessing
 import os
 import pathlib
+import re
+import shutil
 import sys
+from concurrent import futures
+from concurrent.futures.process import BrokenProcessPool
 from typing import Sequence
 
 import numpy as np
 
-from borejax.data import DataError
+from borejax.data import DataError, check_not_starting_worker
 from borejax.data import io as dio
 from borejax.data.folders import LABEL_DIR, PSEUDO_DIR
 
@@ -784,6 +788,7 @@ def generate(output: str | os.PathLike, config: SyntheticConfig = SyntheticConfi
     """Render a dataset into `output` (through a temporary folder renamed at the end)."""
     from tqdm import tqdm
 
+    check_not_starting_worker("borejax.data.synthetic.generate")
     config.validate()
     output = pathlib.Path(output)
     train, val, test = _scene_names(config)
@@ -813,19 +818,24 @@ def generate(output: str | os.PathLike, config: SyntheticConfig = SyntheticConfi
             results = map(_render_chunk, tasks)
             pool = None
         else:
-            # spawn: safe even when the caller has already started JAX's threads.
-            pool = multiprocessing.get_context("spawn").Pool(workers)
-            results = pool.imap(_render_chunk, tasks)
+            # spawn: safe even when the caller has already started JAX's threads. An executor, not
+            # multiprocessing.Pool: Pool replaces a worker that dies (killed for memory, or failing
+            # as it starts: check_not_starting_worker) and then waits forever for its chunk.
+            pool = futures.ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"))
+            results = pool.map(_render_chunk, tasks)
         try:
             for task, res in zip(tasks, results):
                 if task[1] == _TRAIN:
                     scales[task[6]] += res
                 bar.update(task[4] - task[3])
+        except BrokenProcessPool as e:
+            raise DataError(f"rendering {output}: a worker process died (killed for memory? or a script that calls "
+                            "this at its top level instead of under `if __name__ == \"__main__\":`; "
+                            "see the worker's error above)") from e
         finally:
             bar.close()
             if pool is not None:
-                pool.close()
-                pool.join()
+                pool.shutdown(wait=True, cancel_futures=True)
         for i, name in enumerate(train + val):
             folder = tmp / "training" / name
             scene = _scene_for(config, _TRAIN, i)
@@ -867,12 +877,24 @@ def ensure_default_dataset(cache_dir: str | os.PathLike | None = None, *, config
     if _is_complete(root, config):
         print(f"borejax: synthetic dataset at {root}", file=sys.stderr)
         return root
+    check_not_starting_worker("ensure_default_dataset")  # before the lock: the parent holds it
     root.parent.mkdir(parents=True, exist_ok=True)
-    with open(root.parent / f".{root.name}.lock", "w") as lock:
-        fcntl.flock(lock, fcntl.LOCK_EX)  # another process (e.g. a pytest worker) may be rendering it
+    lock_path = root.parent / f".{root.name}.lock"
+    with open(lock_path, "w") as lock:
+        try:
+            fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:  # another process (e.g. a pytest worker) is rendering it
+            print(f"borejax: waiting for another process to finish rendering {root} (lock {lock_path})",
+                  file=sys.stderr, flush=True)
+            fcntl.flock(lock, fcntl.LOCK_EX)
         if _is_complete(root, config):
             print(f"borejax: synthetic dataset at {root}", file=sys.stderr)
             return root
+        # Holding the lock, no render into `root` is running: temporary folders left beside it were
+        # a killed run's (atomic_directory cleans up only after an exception).
+        for stale in root.parent.glob(f".{root.name}.*.partial"):
+            if re.fullmatch(rf"\.{re.escape(root.name)}\.[^.]+\.partial", stale.name):
+                shutil.rmtree(stale, ignore_errors=True)
         if root.exists():
             ours = (root / "synthetic.json").is_file() or (root.is_dir() and not any(root.iterdir()))
             if not ours:
