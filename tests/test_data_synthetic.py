@@ -249,7 +249,7 @@ def test_stale_partial_folders_are_removed_and_a_held_lock_is_announced(tmp_path
     other = tmp_path / ".synth-0123456789.abcdefgh.partial"  # another dataset's (the smoke set's)
     for d in (stale, other):
         (d / "training").mkdir(parents=True)
-    script = ("import sys\nfrom borejax.data import synthetic as S\n"
+    script = ("from borejax.data import synthetic as S\n"
               f"S.ensure_default_dataset({str(root)!r}, config=S.{_TINY!r}, progress=False)\n")
     env = dict(os.environ, PYTHONPATH=str(REPO))
     with open(tmp_path / ".synth.lock", "w") as lock:
