@@ -892,8 +892,9 @@ def ensure_default_dataset(cache_dir: str | os.PathLike | None = None, *, config
             return root
         # Holding the lock, no render into `root` is running: temporary folders left beside it were
         # a killed run's (atomic_directory cleans up only after an exception).
-        for stale in root.parent.glob(f".{root.name}.*.partial"):
-            if re.fullmatch(rf"\.{re.escape(root.name)}\.[^.]+\.partial", stale.name):
+        ours_partial = re.compile(rf"\.{re.escape(root.name)}\.[^.]+\.partial")  # atomic_directory's names
+        for stale in root.parent.iterdir():
+            if ours_partial.fullmatch(stale.name):
                 shutil.rmtree(stale, ignore_errors=True)
         if root.exists():
             ours = (root / "synthetic.json").is_file() or (root.is_dir() and not any(root.iterdir()))
