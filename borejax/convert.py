@@ -221,14 +221,16 @@ def _get_spec(model: str, encoder: str) -> ModelSpec:
     return specs[model]
 
 
-def from_torch(state_dict: Mapping[str, Any], model: str, *, encoder: str = "mpvit_tiny") -> dict:
+def from_torch(state_dict: Mapping[str, Any], model: str, *, encoder: str = "mpvit_tiny",
+               dtype: Any = np.float32) -> dict:
     """Map a PyTorch state dict onto borejax variables `{"params": ..., "batch_stats": ...}`.
 
     `state_dict` maps PyTorch key names to numpy arrays or torch tensors. `model` is "depthnet",
     "posenet", "posenet_encoder" (→ the variables of `PoseNet`'s `encoder` sub-module), an encoder
     config name ("mpvit_tiny", …, "mpvit_tiny_mlp4") or "segnet_encoder" (= "mpvit_tiny_mlp4"),
     both → `MPViT` variables (e.g. `SegNet`'s or `DepthNet`'s "encoder" sub-tree). `encoder` picks
-    DepthNet's encoder size. Raises ConversionError naming every unmatched, missing, mis-shaped or
+    DepthNet's encoder size; `dtype` that of the arrays returned (float64 keeps a float64 network's
+    values exactly). Raises ConversionError naming every unmatched, missing, mis-shaped or
     inconsistent key.
     """
     spec = _get_spec(model, encoder)
@@ -269,7 +271,7 @@ def from_torch(state_dict: Mapping[str, Any], model: str, *, encoder: str = "mpv
             errors.append(f"shape mismatch for {key!r}: checkpoint {tuple(arr.shape)}, "
                           f"borejax expects {want} (as {'/'.join(target)} {targets[target]})")
             continue
-        out[target] = np.asarray(_from_torch_layout(arr, target[-1]), dtype=np.float32)
+        out[target] = np.asarray(_from_torch_layout(arr, target[-1]), dtype=dtype)
 
     for key, canonical, arr in aliases:
         if canonical not in source:

@@ -1,6 +1,6 @@
 """The PyTorch stage-2 step (borejax/torchref/step.py, what `tools/bench.py torch` times) computes
 borejax's step: from the same weights and batch, the same loss terms, gradients, BatchNorm
-statistics and Adam update."""
+statistics and Adam update, compared in float64 (see `both_steps`)."""
 
 from __future__ import annotations
 
@@ -42,14 +42,16 @@ def _randomise_bn(*nets, seed=5):
 
 def _to_borejax(state_dict: dict, model: str) -> dict:
     # Copies: .numpy() shares the tensor's memory, which the optimizer then updates in place.
-    return convert.from_torch({k: v.detach().numpy().copy() for k, v in state_dict.items()}, model)
+    return convert.from_torch({k: v.detach().numpy().copy() for k, v in state_dict.items()}, model,
+                              dtype=np.float64)
 
 
 def _vanishing_floor(grads: dict) -> dict:
-    """Per network, the gradient size below which a leaf is zero but for rounding: 1e-6 of the
-    network's largest gradient. Such leaves are the biases added right before a training-mode
-    BatchNorm, which removes any per-channel constant."""
-    return {net: 1e-6 * max(np.max(np.abs(w)) for k, w in grads.items() if k.startswith(net + "/"))
+    """Per network, the gradient size below which a leaf is zero but for rounding: 1e-9 of the
+    network's largest gradient (in float64 they are ~1e-18 of it, the smallest real ones 1e-5).
+    Such leaves are the biases added right before a training-mode BatchNorm, which removes any
+    per-channel constant."""
+    return {net: 1e-9 * max(np.max(np.abs(w)) for k, w in grads.items() if k.startswith(net + "/"))
             for net in ("depth", "pose")}
 
 
@@ -61,29 +63,55 @@ def _grads_to_borejax(net: torch.nn.Module, model: str) -> dict:
     return _to_borejax(values, model)["params"]
 
 
+def _float64(tree):
+    return jax.tree_util.tree_map(lambda a: np.asarray(a, np.float64), tree)
+
+
 @pytest.fixture(scope="module")
 def both_steps():
+    """One step of each from the same weights and batch, both in float64.
+
+    In float32 the PoseNet leaves are not comparable across frameworks or CPUs: at this size its
+    gradient jumps with rounding-level changes of the input (a ReLU or max-pool decision flips
+    somewhere in the 8x(4x6) and 8x(2x3) maps of layer3/layer4 and the head), so a 1e-6 relative
+    change of the target image alone moves `layer3_1/conv2/kernel`'s gradient by 9% within
+    borejax, in float32 and float64 alike, while dL/dpose moves by 1e-6. Two correct float32 steps
+    (PyTorch and XLA, or XLA on an AVX2 and an AVX-512 host) then differ there by percents
+    (issue 33). In float64 rounding is too small to flip those decisions: the two steps agree to
+    ~5e-8 (the float32 constants both keep, e.g. GELU's sqrt(1/2)), which is what the tolerances
+    below check with margin. The fast CPU kernels (shifted sums, the written-out VJPs) run the
+    same code in float64."""
     step, data = torch_step.build(H, W, B, refs=R, seed=0, lr=LR)
     _randomise_bn(step.depth_net, step.pose_net, step.teacher)
     dv = _to_borejax(step.depth_net.state_dict(), "depthnet")
     pv = _to_borejax(step.pose_net.state_dict(), "posenet")
     tv = _to_borejax(step.teacher.state_dict(), "segnet_encoder")
+    for net in (step.depth_net, step.pose_net, step.teacher):
+        net.double()
+    data = {k: v.double() for k, v in data.items()}
 
     teacher = SegNet(num_classes=7)
     teacher_vars = init_variables(teacher, 1, jax.ShapeDtypeStruct((1, H, W, 3), jnp.float32), train=False)
-    teacher_vars = {"params": {**teacher_vars["params"], "encoder": tv["params"]},
-                    "batch_stats": {**teacher_vars["batch_stats"], "encoder": tv["batch_stats"]}}
-    params = {"depth": dv["params"], "pose": pv["params"]}
-    stats = {"depth": dv["batch_stats"], "pose": pv["batch_stats"]}
-    state = steps.TrainState.create(params, stats, train.make_optimizer(LR, _Cfg))
+    teacher_vars = _float64({"params": {**teacher_vars["params"], "encoder": tv["params"]},
+                             "batch_stats": {**teacher_vars["batch_stats"], "encoder": tv["batch_stats"]}})
+    params = _float64({"depth": dv["params"], "pose": pv["params"]})
+    stats = _float64({"depth": dv["batch_stats"], "pose": pv["batch_stats"]})
     batch = {
         "tgt_img": data["tgt_img"].permute(0, 2, 3, 1).numpy(),
         "ref_imgs": data["ref_imgs"].permute(0, 1, 3, 4, 2).numpy(),
         "K": data["K"].numpy(),
         "pseudo_depth": data["pseudo_depth"].permute(0, 2, 3, 1).numpy(),
     }
-    jax_step = jax.jit(steps.make_depth_step(DepthNet(), PoseNet(), losses.LossWeights(), teacher))
-    new_state, jax_metrics = jax_step(state, batch, jax.random.PRNGKey(0), teacher_vars)
+    with jax.enable_x64(True):  # scoped: this module's arrays only, not the worker's other tests
+        state = steps.TrainState.create(params, stats, train.make_optimizer(LR, _Cfg))
+        jax_step = jax.jit(steps.make_depth_step(DepthNet(), PoseNet(), losses.LossWeights(), teacher))
+        new_state, jax_metrics = jax_step(state, batch, jax.random.PRNGKey(0), teacher_vars)
+        assert new_state.params["pose"]["decoder"]["convs_pose_2"]["kernel"].dtype == jnp.float64
+        # optax's first Adam moment after one step is (1 - b1)·g: borejax's gradient.
+        jax_grads = _float64(jax.tree_util.tree_map(lambda m: m / (1 - _Cfg.optim.b1),
+                                                    new_state.opt_state.inner_state[0].mu))
+        jax_metrics = {k: float(v) for k, v in jax_metrics.items()}
+        jax_after = {"params": _float64(new_state.params), "batch_stats": _float64(new_state.batch_stats)}
 
     torch_metrics = step(data)
     torch_grads = {"depth": _grads_to_borejax(step.depth_net, "depthnet"),
@@ -91,9 +119,7 @@ def both_steps():
     after = {"depth": _to_borejax(step.depth_net.state_dict(), "depthnet"),
              "pose": _to_borejax(step.pose_net.state_dict(), "posenet")}
     torch_after = {kind: {net: v[kind] for net, v in after.items()} for kind in ("params", "batch_stats")}
-    # optax's first Adam moment after one step is (1 - b1)·g: borejax's gradient.
-    jax_grads = jax.tree_util.tree_map(lambda m: m / (1 - _Cfg.optim.b1), new_state.opt_state.inner_state[0].mu)
-    return {"jax": jax_metrics, "torch": torch_metrics, "params0": params, "stats0": stats, "jax_state": new_state,
+    return {"jax": jax_metrics, "torch": torch_metrics, "params0": params, "stats0": stats, "jax_after": jax_after,
             "jax_grads": jax_grads, "torch_grads": torch_grads, "torch_after": torch_after}
 
 
@@ -101,8 +127,8 @@ def test_same_loss_terms_and_gradient_norm(both_steps):
     j, t = both_steps["jax"], both_steps["torch"]
     for key in ("loss", "photo", "geometry", "boundary", "semantic"):
         assert t[key] > 0, key
-        np.testing.assert_allclose(t[key], float(j[key]), rtol=2e-5, err_msg=key)
-    np.testing.assert_allclose(t["grad_norm"], float(j["grad_norm"]), rtol=1e-3)
+        np.testing.assert_allclose(t[key], j[key], rtol=1e-9, err_msg=key)  # ~1e-11 measured
+    np.testing.assert_allclose(t["grad_norm"], j["grad_norm"], rtol=1e-9)
 
 
 def test_same_gradients_leaf_by_leaf(both_steps):
@@ -123,13 +149,13 @@ def test_same_gradients_leaf_by_leaf(both_steps):
             continue
         worst[k] = np.max(np.abs(got[k] - w)) / scale
     assert len(vanishing) < 0.05 * len(want), vanishing
-    bad = {k: v for k, v in worst.items() if v > 2e-3}
+    bad = {k: v for k, v in worst.items() if v > 1e-6}  # ~7e-8 measured: float32 constants
     assert not bad, sorted(bad.items(), key=lambda kv: -kv[1])[:10]
 
 
 def test_same_adam_update_and_batch_statistics(both_steps):
     before = _flat(both_steps["params0"])
-    j_after = _flat(both_steps["jax_state"].params)
+    j_after = _flat(both_steps["jax_after"]["params"])
     g = _flat(both_steps["jax_grads"])
     t_after = _flat(both_steps["torch_after"]["params"])
     checked = 0
@@ -139,16 +165,20 @@ def test_same_adam_update_and_batch_statistics(both_steps):
         # rounding in g, and near-zero gradients may round to either sign: those are left out.
         clear = np.abs(g[k]) > max(1e-3 * np.max(np.abs(g[k])), 1e-6)
         dj, dt = (j_after[k] - w)[clear], (t_after[k] - w)[clear]
-        # Each new weight is rounded to float32 at the weight's own scale: two ulps of it on top.
-        tol = LR * 1e-3 + 2 * np.spacing(np.abs(w[clear]))
+        # A relative error e of g moves lr·g/(|g| + eps) by at most lr·e·eps/|g|: with e up to ~7e-5
+        # at 1e-3 of a leaf's largest entry and |g| >= 1e-6 that is under lr·1e-6.
+        tol = LR * 1e-5
         assert np.all(np.abs(dt - dj) <= tol), (k, np.max(np.abs(dt - dj) - tol))
         checked += clear.sum()
     assert checked > 0.5 * sum(v.size for v in before.values())
-    j_stats = _flat(both_steps["jax_state"].batch_stats)
+    j_stats = _flat(both_steps["jax_after"]["batch_stats"])
     t_stats = _flat(both_steps["torch_after"]["batch_stats"])
     old = _flat(both_steps["stats0"])
     assert j_stats.keys() == t_stats.keys() == old.keys()
     for k in j_stats:
         # Running variances too: both fold in the unbiased batch variance (layers.BatchNormTrain).
-        np.testing.assert_allclose(t_stats[k], j_stats[k], rtol=1e-4, atol=1e-6, err_msg=k)
+        # Measured against each leaf's largest entry, as the gradients: near-zero means carry the
+        # float32 constants' ~1e-8 at the scale of the whole leaf.
+        scale = np.max(np.abs(t_stats[k]))
+        assert np.max(np.abs(t_stats[k] - j_stats[k])) <= 1e-6 * scale, (k, np.max(np.abs(t_stats[k] - j_stats[k])) / scale)
         assert not np.allclose(j_stats[k], old[k], rtol=1e-4, atol=1e-6), k  # the step moved it
