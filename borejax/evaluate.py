@@ -294,8 +294,9 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    # The command line only: a program calling main() keeps its own JAX settings.
-    from borejax.jaxcache import enable_compilation_cache
+    # The command line only: a program calling main() keeps its own process and JAX settings.
+    from borejax import runtime
 
-    enable_compilation_cache()
+    runtime.program_defaults()
+    runtime.enable_compilation_cache()
     sys.exit(main())

@@ -19,8 +19,8 @@ again runs at under 1 GB/s instead of about 5 (BENCHMARKS.md, "Train step: mallo
 The dynamic loader and glibc read these settings at process start only, so `python -m
 borejax.train` restarts itself (execve: same process id and arguments) with them before anything
 else is imported. Environment: `BOREJAX_JEMALLOC=0` skips jemalloc, `BOREJAX_JEMALLOC=PATH` names
-the library; `BOREJAX_HUGEPAGES=0` skips glibc's huge pages. An `LD_PRELOAD` that already holds
-jemalloc, a `MALLOC_CONF` or a `glibc.malloc.hugetlb` tunable the user set are left alone.
+the library; `BOREJAX_HUGEPAGES=0` skips glibc's huge pages. Any `LD_PRELOAD` the user set means
+no restart at all; a `MALLOC_CONF` or a `glibc.malloc.hugetlb` tunable the user set is kept.
 """
 
 from __future__ import annotations
@@ -97,18 +97,21 @@ def restart_environ(environ: Mapping[str, str], jemalloc: str | None | bool = Tr
 
     `jemalloc`: True looks the library up (`find_jemalloc`); a path or None decides it (tests).
     """
-    preload = environ.get("LD_PRELOAD", "")
-    entries = preload.replace(" ", ":").split(":")  # ld.so takes both separators
-    if any("jemalloc" in os.path.basename(e) for e in entries):  # already restarted, or the user's
+    if environ.get("LD_PRELOAD", "").strip():  # already restarted, or the user's own preload: theirs wins
         return None
     lib = find_jemalloc(environ) if jemalloc is True else jemalloc
-    if lib in entries:  # restarted with a library named otherwise (BOREJAX_JEMALLOC=PATH)
-        return None
     if lib and platform.system() == "Linux":
-        env = {**environ, "LD_PRELOAD": f"{lib}:{preload}" if preload else lib}
+        env = {**environ, "LD_PRELOAD": lib}
         env.setdefault("MALLOC_CONF", JEMALLOC_CONF)
         return env
     return hugepage_environ(environ, glibc, thp)
+
+
+def describe_switches(environ: Mapping[str, str]) -> str:
+    """The switches of the restart, for the line a program prints about its malloc."""
+    if environ.get("LD_PRELOAD", "").strip() and "jemalloc" not in allocator():
+        return "LD_PRELOAD is set: left as it is"
+    return f"{JEMALLOC_VAR}=0 / {ENV_VAR}=0 turn borejax's choice off; an LD_PRELOAD of yours disables it"
 
 
 def allocator() -> str:

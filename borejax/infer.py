@@ -9,8 +9,14 @@ Reads: a borejax checkpoint (``borejax.checkpoint.save_variables`` output, a tra
 ``tools/convert_checkpoint.py`` output) and an image (png/jpg), a folder of them, or a video file
 (mp4/avi/mov/mkv/webm/m4v; read with OpenCV).
 
-Writes, per image or video frame ``NAME`` (video frames are ``<video>_<frame index, 6 digits>``),
-into ``--output`` (default: ``<input>_depth`` beside the input):
+Writes into ``--output`` (default: ``<input>_depth`` beside the input), for a video ``CLIP.mp4``:
+
+- ``CLIP_depth.mp4``: the colour-mapped inverse depth (near = bright) at the input's size and frame
+  rate (MPEG-4, OpenCV's ``mp4v``); with ``--side-by-side`` the input frame on its left.
+- with ``--npy``: ``CLIP_depth.npy``, float32 (frames, H, W) depth, one file.
+- with ``--frames``: the per-frame files below too (frames are named ``CLIP_<index, 6 digits>``).
+
+and per image ``NAME`` (of an image or a folder):
 
 - ``NAME_depth.npy``: float32 (H, W) depth at the input's size, in the network's units (metres for
   a model trained with metric supervision; for self-supervised models an unknown scale per scene).
@@ -339,13 +345,18 @@ def run_inference(
     cmap: str = "magma",
     crop: bool = False,
     progress: bool = True,
+    frames: bool | None = None,
+    side_by_side: bool = False,
+    npy: bool = False,
 ) -> list[str]:
     """Predict depth for every frame of ``input_path`` and write the outputs (see module doc).
 
     ``predict`` maps (B, height, width, 3) float32 [0, 1] → (B, height, width) depth (e.g.
     :func:`make_predictor`). Every batch is padded to ``batch_size`` so the model compiles once.
     ``crop``: each frame is cut to its centred window of the network's aspect ratio first (the
-    outputs then have the window's size). Returns the names of the processed frames.
+    outputs then have the window's size). A video gives one ``_depth.mp4`` (``side_by_side``: with
+    the input) and with ``npy`` one ``_depth.npy`` stack; ``frames`` (default: True for images,
+    False for a video) writes the per-frame files. Returns the names of the processed frames.
     """
     import cv2
     from tqdm import tqdm
@@ -354,9 +365,20 @@ def run_inference(
     from borejax.data import transforms
 
     output = pathlib.Path(output)
+    source = pathlib.Path(input_path)
+    video = _is_video(source)
+    if npy and not video:
+        raise UserError("--npy stacks a video's depth maps: give a video as --input (images get one .npy each)")
+    if side_by_side and not video:
+        raise UserError("--side-by-side is for a video's depth video: give a video as --input")
+    frames = (not video) if frames is None else frames
     names: list[str] = []
-    total = count_frames(pathlib.Path(input_path)) if pathlib.Path(input_path).exists() else None
-    with _staging(output) as stage, tqdm(total=total, unit="img", desc="depth", disable=not progress) as bar:
+    total = count_frames(source) if source.exists() else None
+    with _staging(output) as stage, contextlib.ExitStack() as outputs, \
+            tqdm(total=total, unit="frame", desc="depth", disable=not progress) as bar:
+        clip = _DepthVideo(stage, source, side_by_side, npy, cmap) if video else None
+        if clip is not None:
+            outputs.callback(clip.close)
         for batch in _batches(iter_frames(input_path), batch_size):
             net_in = np.zeros((batch_size, height, width, 3), np.float32)
             boxes = [transforms.centre_crop_box(*img.shape[:2], height, width) if crop else (0, 0, *img.shape[:2])
@@ -370,26 +392,108 @@ def run_inference(
                 img = full[y0:y0 + h, x0:x0 + w]
                 depth = cv2.resize(np.ascontiguousarray(depth_net[k], np.float32), (w, h),
                                    interpolation=cv2.INTER_LINEAR)
-                np.save(stage / f"{name}_depth.npy", depth.astype(np.float32))
-                _imwrite(stage / f"{name}_depth.png", depth_to_png16(depth, png_scale))
-                color_rgb = viz.colorize(depth, cmap=cmap, invert=True)
-                _imwrite(stage / f"{name}_color.png", color_rgb[:, :, ::-1])  # cv2 writes BGR
+                if clip is not None:
+                    clip.add(img, depth)
+                if frames:
+                    np.save(stage / f"{name}_depth.npy", depth.astype(np.float32))
+                    _imwrite(stage / f"{name}_depth.png", depth_to_png16(depth, png_scale))
+                    color_rgb = viz.colorize(depth, cmap=cmap, invert=True)
+                    _imwrite(stage / f"{name}_color.png", color_rgb[:, :, ::-1])  # cv2 writes BGR
                 if ply:
                     K_img = K if K is not None else intrinsics_from_fov(fov, *full.shape[:2])
                     K_img = transforms.crop_intrinsics(K_img, x0, y0)  # K of the window
                     write_ply(stage / f"{name}.ply", backproject(depth, K_img), img)
                 names.append(name)
             bar.update(len(batch))
+        if clip is not None:
+            clip.finish()
     return names
+
+
+class _DepthVideo:
+    """A video's outputs, written frame by frame into the staging folder: the colour-mapped depth
+    video and, when asked, the float32 stack (streamed to disk, its .npy header written last, so a
+    long clip never sits in memory)."""
+
+    def __init__(self, stage: pathlib.Path, source: pathlib.Path, side_by_side: bool, npy: bool, cmap: str):
+        import cv2
+
+        cap = cv2.VideoCapture(str(source))
+        fps = cap.get(cv2.CAP_PROP_FPS) if cap.isOpened() else 0.0
+        cap.release()
+        self.fps = fps if 0 < fps < 1000 else 30.0  # some containers report 0 or nonsense
+        self.path = stage / f"{source.stem}_depth.mp4"
+        self.npy_path = stage / f"{source.stem}_depth.npy" if npy else None
+        self.side_by_side, self.cmap = side_by_side, cmap
+        self.writer = self.raw = None
+        self.shape: tuple[int, int] | None = None
+        self.count = 0
+        self.range: tuple[float, float] | None = None
+
+    def _colour_range(self, depth: np.ndarray) -> tuple[float, float]:
+        """The 2nd-98th percentile of inverse depth, smoothed over frames so the colours of a
+        scene do not flicker with each frame's own range."""
+        inv = 1.0 / depth[np.isfinite(depth) & (depth > 0)]
+        if inv.size == 0:
+            return self.range or (0.0, 1.0)
+        lo, hi = (float(v) for v in np.percentile(inv, [2.0, 98.0]))
+        if self.range is not None:
+            lo, hi = 0.9 * self.range[0] + 0.1 * lo, 0.9 * self.range[1] + 0.1 * hi
+        self.range = (lo, hi)
+        return lo, hi
+
+    def add(self, rgb: np.ndarray, depth: np.ndarray) -> None:
+        import cv2
+
+        from borejax import viz
+
+        h, w = depth.shape
+        if self.writer is None:
+            self.shape = (h, w)
+            size = (2 * w if self.side_by_side else w, h)
+            self.writer = cv2.VideoWriter(str(self.path), cv2.VideoWriter_fourcc(*"mp4v"), self.fps, size)
+            if not self.writer.isOpened():
+                raise UserError(f"cannot write {self.path.name}: OpenCV has no MPEG-4 (mp4v) encoder here")
+            if self.npy_path is not None:
+                self.raw = open(self.npy_path.with_suffix(".raw"), "wb")
+        lo, hi = self._colour_range(depth)
+        colour = viz.colorize(depth, vmin=lo, vmax=hi, cmap=self.cmap, invert=True)
+        frame = np.concatenate([rgb, colour], axis=1) if self.side_by_side else colour
+        self.writer.write(np.ascontiguousarray(frame[:, :, ::-1]))  # cv2 writes BGR
+        if self.raw is not None:
+            self.raw.write(np.ascontiguousarray(depth, np.float32).tobytes())
+        self.count += 1
+
+    def finish(self) -> None:
+        """Closes the video and turns the streamed depth into CLIP_depth.npy."""
+        self.close()
+        if self.npy_path is not None and self.count:
+            raw = self.npy_path.with_suffix(".raw")
+            header = {"descr": np.lib.format.dtype_to_descr(np.dtype(np.float32)), "fortran_order": False,
+                      "shape": (self.count, *self.shape)}
+            with open(self.npy_path, "wb") as out, open(raw, "rb") as src:
+                np.lib.format.write_array_header_1_0(out, header)
+                shutil.copyfileobj(src, out, 1 << 24)
+            raw.unlink()
+
+    def close(self) -> None:
+        if self.writer is not None:
+            self.writer.release()
+            self.writer = None
+        if self.raw is not None:
+            self.raw.close()
+            self.raw = None
 
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="python -m borejax.infer",
         description="Predict depth with a borejax DepthNet for an image, a folder of images or a "
-                    "video. Reads a checkpoint and the input; writes NAME_depth.npy (float32 depth), "
-                    "NAME_depth.png (16-bit, depth x --png-scale), NAME_color.png (colour-mapped "
-                    "inverse depth, RGB) and with --ply NAME.ply (coloured point cloud) per frame.",
+                    "video. Reads a checkpoint and the input; writes per image NAME_depth.npy (float32 "
+                    "depth), NAME_depth.png (16-bit, depth x --png-scale), NAME_color.png (colour-mapped "
+                    "inverse depth, RGB) and with --ply NAME.ply (coloured point cloud); for a video "
+                    "CLIP.mp4 one CLIP_depth.mp4 (colour-mapped depth), with --npy one CLIP_depth.npy "
+                    "and with --frames the per-frame files too.",
         epilog="example: python -m borejax.infer --checkpoint runs/nyu --input img.jpg --ply --fov 60",
     )
     p.add_argument("--checkpoint", required=True, help="borejax checkpoint folder or training workdir")
@@ -405,6 +509,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help="16-bit png counts per depth unit (default 1000: millimetres)")
     p.add_argument("--cmap", default="magma", help="matplotlib colormap of the colour png (default magma)")
     p.add_argument("--ply", action="store_true", help="also write a coloured point cloud per frame")
+    p.add_argument("--side-by-side", action="store_true",
+                   help="video input: the depth video shows the input frame on the left of the depth")
+    p.add_argument("--npy", action="store_true",
+                   help="video input: also write all depth maps as one float32 (frames, H, W) CLIP_depth.npy")
+    p.add_argument("--frames", action="store_true",
+                   help="video input: also write the per-frame files (npy, 16-bit png, colour png), as for images")
     cam = p.add_mutually_exclusive_group()
     cam.add_argument("--intrinsics", help="3x3 K (9 numbers) at the input resolution (before --crop), for --ply")
     cam.add_argument("--fov", type=float, help="horizontal field of view of the input in degrees (before --crop), for --ply")
@@ -468,7 +578,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         predict = make_predictor(model, variables)
         names = run_inference(predict, inp, output, height=height, width=width, batch_size=args.batch_size,
                               ply=args.ply, K=K, fov=args.fov, png_scale=args.png_scale, cmap=args.cmap,
-                              crop=args.crop, progress=not args.no_progress)
+                              crop=args.crop, progress=not args.no_progress, frames=True if args.frames else None,
+                              side_by_side=args.side_by_side, npy=args.npy)
     except UserError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
@@ -477,8 +588,9 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    # The command line only: a program calling main() keeps its own JAX settings.
-    from borejax.jaxcache import enable_compilation_cache
+    # The command line only: a program calling main() keeps its own process and JAX settings.
+    from borejax import runtime
 
-    enable_compilation_cache()
+    runtime.program_defaults()
+    runtime.enable_compilation_cache()
     sys.exit(main())

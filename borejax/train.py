@@ -19,10 +19,10 @@ workdir resumes where it stopped, with the same next batch; a finished run exits
 
 from __future__ import annotations
 
-if __name__ == "__main__":  # first, before JAX loads: the loader and glibc read their settings at start-up only
-    from borejax import hostmem
+if __name__ == "__main__":  # first, before JAX loads: the loader, glibc and XLA read their settings at start-up
+    from borejax import runtime
 
-    hostmem.restart_for_xla_memory()
+    runtime.program_defaults(allocator=True)
 
 import functools
 import json
@@ -43,14 +43,12 @@ from jax.sharding import NamedSharding, PartitionSpec as P
 from tqdm import tqdm
 
 from borejax import checkpoint as bj_checkpoint
-from borejax import hostmem, losses, steps
-from borejax.jaxcache import enable_compilation_cache
+from borejax import losses, runtime, steps
 from borejax.models import MPViT, DepthNet, PoseNet, SegNet, encoder_config, init_variables
 from borejax.models.mpvit import ENCODER_CONFIGS
 
 PyTree = Any
-REPO_ROOT = pathlib.Path(__file__).resolve().parents[1]
-DEFAULT_CONFIG = REPO_ROOT / "configs" / "default.py"
+DEFAULT_CONFIG = "default"  # a config shipped with borejax (configs/, installed as borejax.configs)
 DEFAULT_WORKDIR = "runs/default"
 STAGES = ("teacher", "stage1", "stage2")
 
@@ -62,18 +60,30 @@ class TrainingError(RuntimeError):
 # --------------------------------------------------------------------------------------------
 # setup
 
-def maybe_initialize_distributed() -> None:
-    """Multi-host: each process is started by the user with BOREJAX_COORDINATOR (host:port),
-    BOREJAX_NUM_PROCESSES and BOREJAX_PROCESS_ID set; one process needs nothing."""
-    coord = os.environ.get("BOREJAX_COORDINATOR")
-    if not coord:
-        return
+def maybe_initialize_distributed(environ=None, initialize=None) -> str | None:
+    """Multi-host: under SLURM (srun) or Open MPI (mpirun) with several processes JAX finds the
+    cluster itself; elsewhere the user starts each process with BOREJAX_COORDINATOR (host:port),
+    BOREJAX_NUM_PROCESSES and BOREJAX_PROCESS_ID. One process needs nothing. Returns the launcher
+    (`runtime.distributed_launch`)."""
+    environ = os.environ if environ is None else environ
+    initialize = _initialize_distributed if initialize is None else initialize
+    launch = runtime.distributed_launch(environ)
+    if launch is None:
+        return None
+    if launch == "borejax":
+        initialize(coordinator_address=environ["BOREJAX_COORDINATOR"],
+                   num_processes=int(environ["BOREJAX_NUM_PROCESSES"]),
+                   process_id=int(environ["BOREJAX_PROCESS_ID"]))
+    else:
+        initialize()
+    return launch
+
+
+def _initialize_distributed(**kwargs) -> None:
     # Cross-process collectives on CPU need gloo; the setting is ignored by other backends. (Asking
     # jax for its backend here would initialise it, which must not happen before initialize().)
     jax.config.update("jax_cpu_collectives_implementation", "gloo")
-    jax.distributed.initialize(coordinator_address=coord,
-                               num_processes=int(os.environ["BOREJAX_NUM_PROCESSES"]),
-                               process_id=int(os.environ["BOREJAX_PROCESS_ID"]))
+    jax.distributed.initialize(**kwargs)
 
 
 def to_host(tree: PyTree) -> PyTree:
@@ -647,7 +657,6 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
             s in stages and not (workdir / s / "done.json").exists() for s in ("stage1", "stage2")):
         # Loaded again by the depth stage; a wrong one fails here, not after the teacher stage.
         init_depth_pose(config, config.seed + 10, config.data.height, config.data.width)
-    print(f"malloc: {hostmem.allocator()} (borejax/hostmem.py)", flush=True)
     mesh = make_mesh()
     logger = Logger(workdir)
     results: dict[str, dict] = {}
@@ -740,14 +749,36 @@ def _split_config_arg(argv: list[str]) -> tuple[str, list[str]]:
     return path, rest
 
 
+def shipped_configs() -> dict[str, pathlib.Path]:
+    """borejax's own configs by name ("default", "smoke", ...): the repository's configs/, which
+    installs as the package borejax.configs."""
+    import importlib.resources
+
+    folder = importlib.resources.files("borejax.configs")
+    return {f.name[:-3]: pathlib.Path(str(f)) for f in folder.iterdir()
+            if f.name.endswith(".py") and not f.name.startswith("_")}
+
+
+def config_path(arg: str) -> pathlib.Path:
+    """The file that `--config ARG` names: a file that exists, else a shipped config by name
+    (`smoke`, `smoke.py`, or `configs/smoke.py` run from outside the checkout)."""
+    file = pathlib.Path(arg).expanduser()
+    if file.is_file():
+        return file
+    shipped = shipped_configs()
+    name = file.name[:-3] if file.name.endswith(".py") else file.name
+    if name in shipped and (file.parent == pathlib.Path(".") or file.parent.name == "configs"):
+        return shipped[name]
+    raise TrainingError(f"--config {arg}: no such file, and not one of borejax's configs "
+                        f"({', '.join(sorted(shipped))}, in {next(iter(shipped.values())).parent})")
+
+
 def load_config_file(path: str) -> ml_collections.ConfigDict:
-    """`get_config()` of a config file; TrainingError naming the file when it is missing or broken."""
+    """`get_config()` of a config file or shipped config (`config_path`); TrainingError naming it
+    when it is missing or broken."""
     import importlib.util
 
-    file = pathlib.Path(path).expanduser()
-    if not file.is_file():
-        known = ", ".join(sorted(f.name for f in (REPO_ROOT / "configs").glob("*.py")))
-        raise TrainingError(f"--config {path}: no such file (borejax's configs, in {REPO_ROOT / 'configs'}: {known})")
+    file = config_path(path)
     spec = importlib.util.spec_from_file_location(f"borejax_config_{file.stem}", file)
     module = importlib.util.module_from_spec(spec)
     try:
@@ -800,10 +831,12 @@ def main(argv=None) -> int:
     argv = argv[:1] + rest
     try:
         config = load_config_file(path)
+        path = str(config_path(path))  # messages name the file
         if any(a in ("-h", "--help", "--helpfull") for a in argv[1:]):
             print(__doc__)
             print("Flags:")
-            print(f"  --config FILE     training config (default {DEFAULT_CONFIG})")
+            print(f"  --config FILE|NAME  training config: a file, or one of borejax's by name "
+                  f"({', '.join(sorted(shipped_configs()))}; default {DEFAULT_CONFIG})")
             print(f"  --workdir DIR     checkpoints, logs and exports (default {DEFAULT_WORKDIR})")
             print("  --config.FIELD=VALUE   override one config field")
             print(f"\nConfig fields of {path} (values as that file sets them):")
@@ -819,7 +852,7 @@ def main(argv=None) -> int:
     except (flags.Error, TrainingError) as exc:  # each message names the flag or file
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    enable_compilation_cache()
+    runtime.enable_compilation_cache()
     maybe_initialize_distributed()
     try:
         results = train_and_evaluate(flags_.config, flags_.workdir)

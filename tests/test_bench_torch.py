@@ -24,10 +24,13 @@ def test_environments_preload_jemalloc_or_drop_it(tmp_path):
     envs = torch_step.malloc_environments(parent, jemalloc=lib)
     assert envs["glibc"] == {"A": "1", "GLIBC_TUNABLES": "glibc.x=1"}
     assert envs["jemalloc"] == parent
-    # From a glibc parent: jemalloc goes ahead of the user's own preload; glibc's preloads nothing.
-    envs = torch_step.malloc_environments({"A": "1", "LD_PRELOAD": "libx.so"}, jemalloc=lib)
-    assert envs["jemalloc"] == {"A": "1", "LD_PRELOAD": f"{lib}:libx.so", "MALLOC_CONF": hostmem.JEMALLOC_CONF}
+    # From a glibc parent: jemalloc preloaded, glibc's preloads nothing.
+    envs = torch_step.malloc_environments({"A": "1"}, jemalloc=lib)
+    assert envs["jemalloc"] == {"A": "1", "LD_PRELOAD": lib, "MALLOC_CONF": hostmem.JEMALLOC_CONF}
     assert envs["glibc"] == {"A": "1"}
+    # A user's own preload: borejax would not restart, so neither does the "jemalloc" row.
+    envs = torch_step.malloc_environments({"A": "1", "LD_PRELOAD": "libx.so"}, jemalloc=lib)
+    assert envs["jemalloc"] == {"A": "1", "LD_PRELOAD": "libx.so"} and envs["glibc"] == {"A": "1"}
 
 
 def test_each_environment_runs_the_malloc_it_is_named_for():

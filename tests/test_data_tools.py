@@ -1,7 +1,4 @@
-"""tools/video_to_dataset.py and tools/make_pseudo_depth.py on tiny generated inputs."""
-
-import importlib.util
-import pathlib
+"""borejax/tools/video_to_dataset.py and make_pseudo_depth.py (tools/ runs them) on tiny generated inputs."""
 
 import cv2
 import numpy as np
@@ -10,19 +7,8 @@ import pytest
 from borejax.data import DataError, folders, transforms
 from borejax.data import io as dio
 from borejax.data.pipeline import TrainLoader
-
-TOOLS = pathlib.Path(__file__).resolve().parents[1] / "tools"
-
-
-def _load_tool(name):
-    spec = importlib.util.spec_from_file_location(f"_tool_{name}", TOOLS / f"{name}.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
-
-
-v2d = _load_tool("video_to_dataset")
-mpd = _load_tool("make_pseudo_depth")
+from borejax.tools import make_pseudo_depth as mpd
+from borejax.tools import video_to_dataset as v2d
 
 
 def _texture(h, w, shift, seed=0):

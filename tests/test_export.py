@@ -9,7 +9,6 @@ batch through the CLI. The graph passes are tested on small graphs of their own.
 from __future__ import annotations
 
 import collections
-import importlib.util
 import json
 import pathlib
 
@@ -35,10 +34,9 @@ DYNAMIC_GROUP = pytest.mark.xdist_group("export_dynamic")
 
 
 def _export_cli():
-    spec = importlib.util.spec_from_file_location("export_onnx", ROOT / "tools" / "export_onnx.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod.main
+    from borejax.tools import export_onnx
+
+    return export_onnx.main
 
 
 def _dims(value_info) -> list:
@@ -50,10 +48,9 @@ def _dims(value_info) -> list:
 
 
 def _convert_cli():
-    spec = importlib.util.spec_from_file_location("convert_checkpoint", ROOT / "tools" / "convert_checkpoint.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod.main
+    from borejax.tools import convert_checkpoint
+
+    return convert_checkpoint.main
 
 
 @pytest.fixture(scope="module")

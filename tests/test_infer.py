@@ -184,11 +184,39 @@ def test_video_frames(setup, tmp_path):
     for k in range(3):
         writer.write(_rgb(60, 80, 10 + k)[:, :, ::-1])
     writer.release()
+    base = ("--checkpoint", setup["ckpt"], "--input", video, "--height", H, "--width", W, "--batch-size", BATCH)
+
+    def frames_of(path):
+        cap = cv2.VideoCapture(str(path))
+        got = []
+        while True:
+            ok, bgr = cap.read()
+            if not ok:
+                break
+            got.append(bgr)
+        cap.release()
+        return got
+
+    # By default one playable video and nothing per frame.
     out = tmp_path / "vid"
-    assert _run("--checkpoint", setup["ckpt"], "--input", video, "--output", out,
-                "--height", H, "--width", W, "--batch-size", BATCH) == 0
+    assert _run(*base, "--output", out) == 0
+    assert sorted(p.name for p in out.iterdir()) == ["clip_depth.mp4"]
+    got = frames_of(out / "clip_depth.mp4")
+    assert len(got) == 3 and got[0].shape == (60, 80, 3)
+    assert got[0].std() > 1  # a colour map, not a blank frame
+
+    # --side-by-side: the input on the left; --npy: one (frames, H, W) stack; --frames: per-frame files too.
+    out = tmp_path / "vid2"
+    assert _run(*base, "--output", out, "--side-by-side", "--npy", "--frames") == 0
+    got = frames_of(out / "clip_depth.mp4")
+    assert len(got) == 3 and got[0].shape == (60, 160, 3)
+    first_input = _rgb(60, 80, 10)[:, :, ::-1].astype(np.float32)
+    assert np.abs(got[0][:, :80].astype(np.float32) - first_input).mean() < 25  # MJPG then mp4v: lossy twice
+    stack = np.load(out / "clip_depth.npy")
+    assert stack.shape == (3, 60, 80) and stack.dtype == np.float32
     for k in range(3):
-        assert np.load(out / f"clip_{k:06d}_depth.npy").shape == (60, 80)
+        np.testing.assert_array_equal(np.load(out / f"clip_{k:06d}_depth.npy"), stack[k])
+    assert not list(out.glob("*.raw")) and not list(out.glob(".infer-*"))
 
 
 def _fails(capsys, *argv) -> str:
@@ -229,6 +257,10 @@ def test_bad_inputs_name_the_problem_and_write_nothing(setup, tmp_path, capsys):
     assert "file.txt" in _fails(capsys, "--checkpoint", ck, "--input", imgs, "--output", blocker / "o", *size)
     # --ply without a camera.
     assert "--intrinsics" in _fails(capsys, "--checkpoint", ck, "--input", imgs, "--output", out, "--ply", *size)
+    # The video-only outputs asked of images.
+    assert "--npy" in _fails(capsys, "--checkpoint", ck, "--input", imgs, "--output", out, "--npy", *size)
+    assert "--side-by-side" in _fails(capsys, "--checkpoint", ck, "--input", imgs, "--output", out,
+                                      "--side-by-side", *size)
     assert not out.exists()
 
 

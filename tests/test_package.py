@@ -1,6 +1,6 @@
-"""`import borejax` sets its XLA:CPU default flags unless the user has chosen otherwise; `python -m
-borejax.train` restarts itself with jemalloc or glibc's huge pages for malloc (borejax/hostmem.py);
-tools/gpu_check.sh prepares the dependency pin it needs."""
+"""`python -m borejax.train` restarts itself with jemalloc or glibc's huge pages for malloc
+(borejax/hostmem.py); the requirements are ranges with a lock beside them; tools/gpu_check.sh
+prepares the dependency pin it needs. (The programs' other defaults: tests/test_runtime.py.)"""
 
 import json
 import os
@@ -12,34 +12,6 @@ import tomllib
 import pytest
 from packaging.requirements import Requirement
 from packaging.utils import canonicalize_name
-
-SHOW = "import os, borejax; print(os.environ.get('XLA_FLAGS', '<unset>'))"
-
-
-def _flags_after_import(**env) -> str:
-    full = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "BOREJAX_XLA_DEFAULTS")}
-    full.update(env)
-    return subprocess.run([sys.executable, "-c", SHOW], env=full, capture_output=True, text=True,
-                          check=True).stdout.strip()
-
-
-YNN, SCHED = "--xla_cpu_experimental_ynn_fusion_type=", "--xla_cpu_enable_concurrency_optimized_scheduler=true"
-
-
-@pytest.mark.parametrize("env,expected", [
-    ({}, f"{YNN} {SCHED}"),
-    ({"XLA_FLAGS": "--xla_force_host_platform_device_count=4"},
-     f"--xla_force_host_platform_device_count=4 {YNN} {SCHED}"),
-    # The user's own value of a flag is kept as it is; the other default is still added.
-    ({"XLA_FLAGS": "--xla_cpu_experimental_ynn_fusion_type=individual_dot"},
-     f"--xla_cpu_experimental_ynn_fusion_type=individual_dot {SCHED}"),
-    ({"XLA_FLAGS": "--xla_cpu_enable_concurrency_optimized_scheduler=false"},
-     f"--xla_cpu_enable_concurrency_optimized_scheduler=false {YNN}"),
-    ({"BOREJAX_XLA_DEFAULTS": "0"}, "<unset>"),
-])
-def test_xla_cpu_defaults(env, expected):
-    assert _flags_after_import(**env) == expected
-
 
 def test_hugepage_environ():
     from borejax import hostmem
@@ -62,9 +34,11 @@ def test_restart_environ(tmp_path):
     lib = str(tmp_path / "libjemalloc.so.2")
     assert hostmem.restart_environ({"A": "1"}, jemalloc=lib) == \
         {"A": "1", "LD_PRELOAD": lib, "MALLOC_CONF": hostmem.JEMALLOC_CONF}
-    # The user's preloads come after it; their own MALLOC_CONF is kept.
-    env = hostmem.restart_environ({"LD_PRELOAD": "libx.so", "MALLOC_CONF": "narenas:2"}, jemalloc=lib)
-    assert env["LD_PRELOAD"] == f"{lib}:libx.so" and env["MALLOC_CONF"] == "narenas:2"
+    # Their own MALLOC_CONF is kept; any LD_PRELOAD of theirs (or ours, after the restart) means no restart.
+    env = hostmem.restart_environ({"MALLOC_CONF": "narenas:2"}, jemalloc=lib)
+    assert env["LD_PRELOAD"] == lib and env["MALLOC_CONF"] == "narenas:2"
+    assert hostmem.restart_environ({"LD_PRELOAD": "libtcmalloc.so"}, jemalloc=lib) is None
+    assert hostmem.restart_environ({"LD_PRELOAD": "libtcmalloc.so"}, jemalloc=None, glibc=(2, 36), thp=True) is None
     assert hostmem.restart_environ({"LD_PRELOAD": "/opt/libjemalloc.so"}, jemalloc=lib) is None  # done already
     # Without jemalloc: glibc's huge pages, by hugepage_environ's rules.
     assert hostmem.restart_environ({}, jemalloc=None, glibc=(2, 36), thp=True) == {"GLIBC_TUNABLES": "glibc.malloc.hugetlb=1"}
@@ -155,11 +129,23 @@ def _pyproject_requirements() -> list[Requirement]:
 
 def test_gpu_check_script_prepares_the_pinned_ml_collections():
     """tools/gpu_check.sh parses as bash, and the wheel its header tells a session to download is
-    the ml_collections version pyproject pins (the device image lacks that package)."""
+    the ml_collections version the lock pins (the device image lacks that package)."""
     script = REPO / "tools" / "gpu_check.sh"
     subprocess.run(["bash", "-n", str(script)], check=True)
-    (pin,) = [r.specifier for r in _pyproject_requirements() if canonicalize_name(r.name) == "ml-collections"]
-    assert f"-d .whl ml_collections{pin}" in script.read_text()
+    (pin,) = [line for line in (REPO / "requirements-lock.txt").read_text().splitlines()
+              if canonicalize_name(line.split("==")[0]) == "ml-collections"]
+    assert f"-d .whl ml_collections=={pin.split('==')[1]}" in script.read_text()
+
+
+def test_pyproject_has_ranges_and_the_lock_has_pins():
+    """A library's requirements: lower bounds in pyproject (torch alone pinned: a looser torch pulls
+    a CUDA build), exact versions only in requirements-lock.txt."""
+    for req in _pyproject_requirements():
+        ops = {spec.operator for spec in req.specifier}
+        if canonicalize_name(req.name) == "torch":
+            assert ops == {"=="}, req
+        else:
+            assert ">=" in ops and "==" not in ops, req
 
 
 def test_lock_file_is_exactly_the_closure_of_pyprojects_pins():

@@ -1,4 +1,4 @@
-"""borejax.torchref.nets (the official networks in plain PyTorch) against the golden fixtures."""
+"""benchlib.torchref.nets (the official networks in plain PyTorch) against the golden fixtures."""
 
 import json
 
@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from borejax.models import layers
-from borejax.torchref import nets
+from benchlib.torchref import nets
 from tests.conftest import GOLDEN_DIR, load_golden
 
 DEPTH_FIXTURE = "depthnet_tiny_256x320.npz"

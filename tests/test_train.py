@@ -160,7 +160,8 @@ def test_help_lists_the_given_configs_fields(capsys):
 @pytest.mark.parametrize("args, message", [
     (["--config.stage1.lrr=1"], "default.py has no field 'stage1.lrr'; did you mean stage1.lr"),
     (["--config", SMOKE, "--config.stag", "stage1"], "smoke.py has no field 'stag'; did you mean stage"),
-    (["--config", "configs/nope.py"], "--config configs/nope.py: no such file (borejax's configs, in "),
+    (["--config", "configs/nope.py"], "--config configs/nope.py: no such file, and not one of borejax's configs"),
+    (["--config", "nope"], "--config nope: no such file, and not one of borejax's configs (default, kitti, nyu, smoke"),
     (["--config=configs/nope.py", "--help"], "--config configs/nope.py: no such file"),
     (["--config.stage1.lr=abc"], "flag --config.stage1.lr=abc: could not convert string to float"),
     (["--workdirr", "x"], "Unknown command line flag 'workdirr'"),

@@ -67,6 +67,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from borejax import runtime
+
+    # Before JAX starts: measure with the CPU defaults borejax's programs run with.
+    runtime.program_defaults()
     args = build_parser().parse_args(argv)
     module = importlib.import_module(SECTIONS[args.section])
     result = _as_result(module.run(args))

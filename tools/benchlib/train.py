@@ -51,7 +51,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--xla-flags", action="append", default=None, metavar="FLAGS",
                         help="an XLA_FLAGS set to compare (repeat the option; one subprocess each; "
                              "default: the environment's). Write --xla-flags=... for values starting with --. "
-                             "`import borejax` adds its CPU defaults to each set unless BOREJAX_XLA_DEFAULTS=0; "
+                             "bench.py adds borejax's CPU defaults to each set, as its programs do, unless "
+                             "BOREJAX_XLA_DEFAULTS=0; "
                              "the table shows the flags each row ran with")
     parser.add_argument("--one", default=None, help=argparse.SUPPRESS)  # internal: one measurement in this process
 

@@ -13,8 +13,8 @@ from __future__ import annotations
 
 import torch
 
-from borejax.torchref import losses
-from borejax.torchref.nets import MPViT, DepthNet, PoseNet, normalize
+from benchlib.torchref import losses
+from benchlib.torchref.nets import MPViT, DepthNet, PoseNet, normalize
 
 
 class Stage2Step:

@@ -1,0 +1,82 @@
+"""Export a borejax DepthNet checkpoint to ONNX (opset 17) for ONNX Runtime and TensorRT.
+
+Example::
+
+    python tools/export_onnx.py --checkpoint runs/nyu --height 256 --width 320 \\
+        --output depthnet_256x320.onnx --dynamic-batch --fp16
+
+Reads a borejax checkpoint (``borejax.checkpoint`` folder, training workdir, or
+``tools/convert_checkpoint.py`` output). Writes ``--output`` (one self-contained .onnx file,
+weights inside) and with ``--fp16`` also ``<output stem>_fp16.onnx``. Graph: input ``image``
+float32 (N, 3, H, W) RGB in [0, 1] (ImageNet normalisation is inside), output ``depth`` float32
+(N, 1, H, W). Before anything is written the graph passes ``onnx.checker``, uses only ops that
+TensorRT 8.6 / 10 parse (``borejax/export/tensorrt_ops.txt``) and matches the JAX model in ONNX
+Runtime to ``--rtol`` (max element-wise relative error on depth, default 1e-4); the file is
+written under a temporary name and renamed. ``--report FILE`` stores the checks as JSON.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import pathlib
+import sys
+from typing import Sequence
+
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="tools/export_onnx.py",
+        description="Export a DepthNet checkpoint to a checked ONNX file (opset 17): input 'image' "
+                    "(N,3,H,W) RGB [0,1], output 'depth' (N,1,H,W). Reads --checkpoint; writes "
+                    "--output (and <stem>_fp16.onnx with --fp16).",
+        epilog="example: python tools/export_onnx.py --checkpoint runs/nyu --height 256 --width 320 "
+               "--output depthnet.onnx --dynamic-batch",
+    )
+    p.add_argument("--checkpoint", required=True, help="borejax checkpoint folder or training workdir")
+    p.add_argument("--height", type=int, required=True, help="input height, a multiple of 32")
+    p.add_argument("--width", type=int, required=True, help="input width, a multiple of 32")
+    p.add_argument("--output", required=True, help="the .onnx file to write")
+    p.add_argument("--dynamic-batch", action="store_true", help="symbolic batch dimension N (default: static)")
+    p.add_argument("--batch-size", type=int, default=1, help="static batch size (default 1)")
+    p.add_argument("--fp16", action="store_true", help="also write a float16 copy and report its error")
+    p.add_argument("--rtol", type=float, default=1e-4, help="max relative depth error ORT vs JAX (default 1e-4)")
+    p.add_argument("--report", help="write the export checks (ops, parity, fp16 error) as JSON here")
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    from borejax.export.onnx import ExportError, export_depthnet
+    from borejax.infer import UserError, load_depthnet
+
+    try:
+        for flag, v in (("--height", args.height), ("--width", args.width)):
+            if v <= 0 or v % 32:
+                raise UserError(f"{flag} {v}: the network needs a positive multiple of 32 "
+                                f"(e.g. {max(32, round(v / 32) * 32)})")
+        out = pathlib.Path(args.output)
+        if out.suffix != ".onnx":
+            raise UserError(f"--output {out}: expected a file name ending in .onnx")
+        if not out.parent.is_dir():
+            raise UserError(f"--output {out}: folder {out.parent} does not exist")
+        if args.report and not pathlib.Path(args.report).parent.is_dir():
+            raise UserError(f"--report {args.report}: folder does not exist")
+        model, variables, meta = load_depthnet(args.checkpoint)
+        report = export_depthnet(
+            variables, encoder=meta.get("encoder", "mpvit_tiny"), height=args.height, width=args.width,
+            output=out, dynamic_batch=args.dynamic_batch, batch_size=args.batch_size, fp16=args.fp16,
+            rtol=args.rtol)
+    except (UserError, ValueError, ExportError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    if args.report:
+        from borejax.data.io import write_text
+
+        write_text(args.report, json.dumps(report, indent=2, sort_keys=True) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
