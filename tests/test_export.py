@@ -310,3 +310,26 @@ def test_upsample_pad_layernorm_gelu_softmax_rewrites_are_exact():
     got = bx_onnx.run_onnx(dyn, images)
     ref3 = np.asarray(fn(images))
     assert np.abs(got - ref3).max() < 1e-5 * np.abs(ref3).max()
+
+
+def test_fp16_copy_clamps_weights_to_the_float16_range():
+    """A weight beyond float16's range becomes ±65504, not inf (a plain astype gives inf), a tiny
+    nonzero one the smallest subnormal, not 0; the copy keeps float32 I/O, sorted, and runs."""
+    from onnx import helper, numpy_helper
+
+    w = np.array([[1e5, -2e5], [0.5, 1e-9]], np.float32)
+    graph = helper.make_graph(
+        [helper.make_node("MatMul", ["image", "w"], ["mm"]), helper.make_node("Relu", ["mm"], ["depth"])], "g",
+        [helper.make_tensor_value_info("image", onnx.TensorProto.FLOAT, [1, 2])],
+        [helper.make_tensor_value_info("depth", onnx.TensorProto.FLOAT, [1, 2])],
+        [numpy_helper.from_array(w, "w")])
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+    with np.errstate(over="ignore"):
+        assert np.isinf(w.astype(np.float16)).any()  # what an unclamped cast would store
+    m16 = bx_onnx.to_float16(model)
+    onnx.checker.check_model(m16, full_check=True)  # also: nodes in topological order
+    (w16,) = [numpy_helper.to_array(t) for t in m16.graph.initializer]
+    assert w16.dtype == np.float16
+    np.testing.assert_array_equal(w16, np.array([[65504, -65504], [0.5, 5.96e-8]], np.float16))
+    out = bx_onnx.run_onnx(m16, np.array([[1.0, 0.0]], np.float32))
+    assert out.dtype == np.float32 and np.isfinite(out).all() and out[0, 0] == 65504

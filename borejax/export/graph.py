@@ -59,6 +59,7 @@ __all__ = [
     "eliminate_dead",
     "resolve_batch_shapes",
     "op_counts",
+    "toposort",
 ]
 
 # Ops never evaluated at export time (random, or control flow with subgraphs).
@@ -124,7 +125,7 @@ def _unique(graph: onnx.GraphProto, base: str) -> str:
     return name
 
 
-def _toposort(graph: onnx.GraphProto) -> None:
+def toposort(graph: onnx.GraphProto) -> None:
     """Stable topological order (rewrites may create a node after the consumer of its output)."""
     produced_by = {o: k for k, n in enumerate(graph.node) for o in n.output}
     nodes = list(graph.node)
@@ -379,7 +380,7 @@ def fuse_hardswish(model: onnx.ModelProto) -> bool:
             kept.append(n)
     del g.node[:]
     g.node.extend(kept)
-    _toposort(g)
+    toposort(g)
     return True
 
 
@@ -886,7 +887,7 @@ def fuse_resize_and_pad(model: onnx.ModelProto) -> bool:
             keep.append(n)
     del g.node[:]
     g.node.extend(keep)
-    _toposort(g)
+    toposort(g)
     return True
 
 
@@ -1005,7 +1006,7 @@ def softmax_last_axis(model: onnx.ModelProto) -> bool:
         sm.attribute.append(helper.make_attribute("axis", new_axis))
         changed = True
     if changed:
-        _toposort(g)
+        toposort(g)
     return changed
 
 
@@ -1213,7 +1214,7 @@ def sink_transposes(model: onnx.ModelProto) -> bool:
             keep = [n for n in g.node if id(n) not in removed]
             del g.node[:]
             g.node.extend(keep)
-        _toposort(g)
+        toposort(g)
         changed_any = True
     return changed_any
 
@@ -1437,7 +1438,7 @@ def optimize(model: onnx.ModelProto, max_rounds: int = 20, *, expand_multiplier:
         expand_channel_multiplier(out)
     canonical_gelu(out)
     eliminate_dead(out)
-    _toposort(out.graph)
+    toposort(out.graph)
     # Domains the graph does not use are noise (and unknown ones trouble some parsers).
     used = {n.domain for n in out.graph.node} | {""}
     keep = [o for o in out.opset_import if o.domain in used or o.domain == "ai.onnx"]

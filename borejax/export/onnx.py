@@ -298,57 +298,28 @@ def relative_error(pred: np.ndarray, ref: np.ndarray) -> dict[str, float]:
 # ----------------------------------------------------------------------------------------------
 # float16 copy
 
-# Inputs that must stay float32 whatever the graph's precision (sizes / scales, not data).
-_KEEP_FLOAT32_INPUTS = {("Resize", 1), ("Resize", 2), ("Range", 0), ("Range", 1), ("Range", 2)}
+# Op types left in float32 besides onnxruntime's own list (its DEFAULT_OP_BLOCK_LIST: Range, Min,
+# Max, Upsample, ...): none is needed by DepthNet's graph so far (see to_float16).
+FP16_KEEP_FLOAT32_OPS: tuple[str, ...] = ()
 
 
-def to_float16(model: onnx.ModelProto) -> onnx.ModelProto:
-    """A float16 copy: float32 weights and activations become float16; ``image`` and ``depth``
-    stay float32 (a Cast at each end), so callers feed the same arrays as to the fp32 file."""
+def to_float16(model: onnx.ModelProto, keep_float32_ops: tuple[str, ...] = FP16_KEEP_FLOAT32_OPS) -> onnx.ModelProto:
+    """A float16 copy through onnxruntime's float16 converter.
+
+    Weights and activations become float16; values beyond float16's range are clamped to ±65504
+    (and nonzero ones below its smallest subnormal to ±5.96e-8) instead of becoming inf or 0;
+    ``image`` and ``depth`` stay float32 (``keep_io_types``: a Cast at each end), so callers feed
+    the same arrays as to the fp32 file; onnxruntime's list of ops that misbehave in float16 and
+    ``keep_float32_ops`` run in float32 between Casts. Inputs that are sizes or scales (Resize's)
+    stay float32 whatever the precision.
+    """
+    from onnxruntime.transformers.float16 import DEFAULT_OP_BLOCK_LIST, convert_float_to_float16
+
     m = onnx.ModelProto()
     m.CopyFrom(model)
-    g = m.graph
-    keep32 = {n.input[k] for n in g.node for (op, k) in _KEEP_FLOAT32_INPUTS
-              if n.op_type == op and len(n.input) > k}
-    for k, t in enumerate(g.initializer):
-        if t.data_type == TensorProto.FLOAT and t.name not in keep32:
-            g.initializer[k].CopyFrom(numpy_helper.from_array(numpy_helper.to_array(t).astype(np.float16), t.name))
-    for n in g.node:
-        for a in n.attribute:
-            if a.name == "to" and n.op_type == "Cast" and a.i == TensorProto.FLOAT:
-                a.i = TensorProto.FLOAT16
-            elif a.type == onnx.AttributeProto.TENSOR and a.t.data_type == TensorProto.FLOAT:
-                a.t.CopyFrom(numpy_helper.from_array(numpy_helper.to_array(a.t).astype(np.float16), a.t.name))
-    casts_in = []
-    for inp in g.input:
-        if inp.type.tensor_type.elem_type != TensorProto.FLOAT:
-            continue
-        half = inp.name + "_fp16"
-        for n in g.node:
-            for k, i in enumerate(n.input):
-                if i == inp.name:
-                    n.input[k] = half
-        casts_in.append(helper.make_node("Cast", [inp.name], [half], to=TensorProto.FLOAT16,
-                                         name=inp.name + "_to_fp16"))
-    casts_out = []
-    for out in g.output:
-        if out.type.tensor_type.elem_type != TensorProto.FLOAT:
-            continue
-        half = out.name + "_fp16"
-        for n in g.node:
-            for k, o in enumerate(n.output):
-                if o == out.name:
-                    n.output[k] = half
-            for k, i in enumerate(n.input):
-                if i == out.name:
-                    n.input[k] = half
-        casts_out.append(helper.make_node("Cast", [half], [out.name], to=TensorProto.FLOAT,
-                                          name=out.name + "_to_fp32"))
-    nodes = casts_in + list(g.node) + casts_out
-    del g.node[:]
-    g.node.extend(nodes)
-    del g.value_info[:]
-    return onnx.shape_inference.infer_shapes(m, strict_mode=True)
+    m = convert_float_to_float16(m, keep_io_types=True, op_block_list=list(DEFAULT_OP_BLOCK_LIST) + list(keep_float32_ops))
+    graph_opt.toposort(m.graph)  # the converter appends its Casts at the end of the node list
+    return m
 
 
 # ----------------------------------------------------------------------------------------------

@@ -40,7 +40,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--output", required=True, help="the .onnx file to write")
     p.add_argument("--dynamic-batch", action="store_true", help="symbolic batch dimension N (default: static)")
     p.add_argument("--batch-size", type=int, default=1, help="static batch size (default 1)")
-    p.add_argument("--fp16", action="store_true", help="also write a float16 copy and report its error")
+    p.add_argument("--fp16", action="store_true",
+                   help="also write a float16 copy (onnxruntime's converter: float32 I/O, weights clamped to the "
+                        "float16 range) and report its error against float32")
     p.add_argument("--rtol", type=float, default=1e-4, help="max relative depth error ORT vs JAX (default 1e-4)")
     p.add_argument("--report", help="write the export checks (ops, parity, fp16 error) as JSON here")
     return p
