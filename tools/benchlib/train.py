@@ -131,7 +131,7 @@ def measure(size: str, batch: int, iters: int, encoder: str) -> dict:
             "faults_per_step": int(np.median(faults)),
             "malloc": hostmem.allocator(),
             "device": str(jax.devices()[0].device_kind), "loss": float(m["loss"]),
-            # what XLA ran with: the requested set plus what `import borejax` added to it
+            # what XLA ran with: the requested set plus what bench.py's program defaults added to it
             "xla_flags": os.environ.get("XLA_FLAGS", "") or "(none)"}
 
 
