@@ -19,10 +19,17 @@ from tests.train_step_case import build_case
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 SMOKE = str(REPO / "configs" / "smoke.py")
-# Module-scoped fixtures are built once per xdist worker: the tests sharing the smoke run (or the
-# 4-device run) stay on one worker (pyproject's --dist loadgroup), else each worker trains it again.
-SMOKE_GROUP = pytest.mark.xdist_group("train_smoke")
-DEVICES_GROUP = pytest.mark.xdist_group("train_devices")
+
+
+def _slow_group(name: str):
+    """Module-scoped fixtures are built once per xdist worker: the tests sharing the smoke run (or
+    the 4-device run) stay on one worker (pyproject's --dist loadgroup), else each worker trains it
+    again. They are whole training runs: the slow tier (`-m "not slow"` leaves them out)."""
+    return lambda test: pytest.mark.slow(pytest.mark.xdist_group(name)(test))
+
+
+SMOKE_GROUP = _slow_group("train_smoke")
+DEVICES_GROUP = _slow_group("train_devices")
 
 
 def _env(tmp_cache: pathlib.Path, data_dir: pathlib.Path) -> dict:
