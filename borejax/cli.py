@@ -13,11 +13,8 @@ from borejax import runtime
 
 
 def _run(module: str, *, allocator: bool = False, cache: bool = False) -> int:
-    runtime.program_defaults(allocator=allocator)
-    main = importlib.import_module(module).main
-    if cache:
-        runtime.enable_compilation_cache()
-    return main()
+    runtime.program_defaults(allocator=allocator, cache=cache)
+    return importlib.import_module(module).main()
 
 
 def train() -> int:

@@ -297,6 +297,5 @@ if __name__ == "__main__":
     # The command line only: a program calling main() keeps its own process and JAX settings.
     from borejax import runtime
 
-    runtime.program_defaults()
-    runtime.enable_compilation_cache()
+    runtime.program_defaults(cache=True)
     sys.exit(main())

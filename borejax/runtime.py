@@ -2,7 +2,7 @@
 
 Importing borejax changes nothing: no environment variable, JAX option or allocator. The programs
 (`borejax-train`, `python -m borejax.train`, infer, evaluate, export, the tools) call
-`program_defaults` first, before JAX starts, and `enable_compilation_cache` once JAX is imported.
+`program_defaults` first, before JAX starts.
 Each default is announced on stderr in one line that names its switch; the user's own setting
 always wins:
 
@@ -88,16 +88,23 @@ def xla_cpu_flags(environ: Mapping[str, str], jaxlib: str | None = None) -> tupl
     return " ".join([flags.strip(), *added]).strip(), added
 
 
-def program_defaults(*, allocator: bool = False, environ: MutableMapping[str, str] | None = None,
-                     say: Callable[[str], None] = _say) -> None:
-    """The CPU defaults of a borejax program; call it before JAX is imported.
+def program_defaults(*, allocator: bool = False, cache: bool = False,
+                     environ: MutableMapping[str, str] | None = None, say: Callable[[str], None] = _say) -> None:
+    """The defaults of a borejax program; call it before JAX starts computing.
 
     `allocator=True` (training) may re-execute the process with jemalloc or huge pages
     (`borejax.hostmem.restart_for_xla_memory`); it is the first thing done, so nothing is lost.
+    `cache=True` then enables the compilation cache (`enable_compilation_cache`; on any host).
     """
+    environ = os.environ if environ is None else environ
+    _cpu_defaults(allocator, environ, say)
+    if cache:
+        enable_compilation_cache(say=say)
+
+
+def _cpu_defaults(allocator: bool, environ: MutableMapping[str, str], say: Callable[[str], None]) -> None:
     from borejax import hostmem
 
-    environ = os.environ if environ is None else environ
     accel = accelerator_host(environ)
     if accel:
         say(f"CPU defaults (XLA:CPU flags{', malloc restart' if allocator else ''}) skipped: {accel}; "
@@ -130,11 +137,10 @@ def enable_compilation_cache(path: str | os.PathLike | None = None,
     command's time: with the cache a repeated or resumed command loads the compiled programs."""
     import jax
 
-    if os.environ.get("JAX_COMPILATION_CACHE_DIR") and path is None:
-        say(f"JAX compilation cache: {os.environ['JAX_COMPILATION_CACHE_DIR']} (JAX_COMPILATION_CACHE_DIR)")
-        return None
     cache = pathlib.Path(path) if path is not None else compilation_cache_dir()
     if cache is None:
+        if os.environ.get("JAX_COMPILATION_CACHE_DIR"):
+            say(f"JAX compilation cache: {os.environ['JAX_COMPILATION_CACHE_DIR']} (JAX_COMPILATION_CACHE_DIR)")
         return None
     cache.mkdir(parents=True, exist_ok=True)
     jax.config.update("jax_compilation_cache_dir", str(cache))

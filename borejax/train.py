@@ -830,8 +830,8 @@ def main(argv=None) -> int:
     path, rest = _split_config_arg(argv[1:])
     argv = argv[:1] + rest
     try:
-        config = load_config_file(path)
         path = str(config_path(path))  # messages name the file
+        config = load_config_file(path)
         if any(a in ("-h", "--help", "--helpfull") for a in argv[1:]):
             print(__doc__)
             print("Flags:")

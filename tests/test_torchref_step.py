@@ -95,8 +95,8 @@ def both_steps():
     teacher_vars = init_variables(teacher, 1, jax.ShapeDtypeStruct((1, H, W, 3), jnp.float32), train=False)
     teacher_vars = _float64({"params": {**teacher_vars["params"], "encoder": tv["params"]},
                              "batch_stats": {**teacher_vars["batch_stats"], "encoder": tv["batch_stats"]}})
-    params = _float64({"depth": dv["params"], "pose": pv["params"]})
-    stats = _float64({"depth": dv["batch_stats"], "pose": pv["batch_stats"]})
+    params = {"depth": dv["params"], "pose": pv["params"]}  # float64 already (_to_borejax)
+    stats = {"depth": dv["batch_stats"], "pose": pv["batch_stats"]}
     batch = {
         "tgt_img": data["tgt_img"].permute(0, 2, 3, 1).numpy(),
         "ref_imgs": data["ref_imgs"].permute(0, 1, 3, 4, 2).numpy(),

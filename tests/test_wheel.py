@@ -17,7 +17,9 @@ REPO = pathlib.Path(__file__).resolve().parents[1]
 SCRIPTS = ("borejax-train", "borejax-infer", "borejax-evaluate", "borejax-export", "borejax-convert",
            "borejax-video-to-dataset", "borejax-pseudo-depth")
 
-pytestmark = pytest.mark.slow
+# One worker for the module: its wheel fixture is built once, and two in-tree `pip wheel` builds at
+# once collide in build/ (seen: "File exists: build/bdist.../borejax-0.1.0.dist-info").
+pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("wheel")]
 
 
 def _run(cmd, cwd, env, timeout=600) -> subprocess.CompletedProcess:

@@ -37,7 +37,7 @@ from typing import Any, Callable, Mapping
 
 import numpy as np
 import onnx
-from onnx import TensorProto, helper, numpy_helper
+from onnx import helper
 
 from borejax.export import graph as graph_opt
 
