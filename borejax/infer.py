@@ -58,6 +58,8 @@ __all__ = [
     "UserError",
     "load_depthnet",
     "depth_forward",
+    "input_box",
+    "network_input",
     "make_predictor",
     "depth_to_png16",
     "intrinsics_from_fov",
@@ -160,6 +162,25 @@ def depth_forward():
 
         _FORWARD = jax.jit(apply, static_argnums=0)
     return _FORWARD
+
+
+def input_box(image: np.ndarray, height: int, width: int, crop: bool) -> tuple[int, int, int, int]:
+    """(y0, x0, h, w) of the part of ``image`` the network sees: all of it, or with ``crop`` its
+    largest centred window of the network's aspect ratio."""
+    if crop:
+        from borejax.data import transforms
+
+        return transforms.centre_crop_box(*image.shape[:2], height, width)
+    return (0, 0, *image.shape[:2])
+
+
+def network_input(image: np.ndarray, height: int, width: int, crop: bool = False) -> np.ndarray:
+    """An RGB uint8 frame as the network takes it: (height, width, 3) float32 in [0, 1], cut to
+    :func:`input_box` and resized (area when shrinking, bilinear when enlarging)."""
+    from borejax.data import transforms
+
+    y0, x0, h, w = input_box(image, height, width, crop)
+    return transforms.resize(image[y0:y0 + h, x0:x0 + w], height, width).astype(np.float32) / np.float32(255.0)
 
 
 def make_predictor(model: Any, variables: Any):
@@ -381,11 +402,9 @@ def run_inference(
             outputs.callback(clip.close)
         for batch in _batches(iter_frames(input_path), batch_size):
             net_in = np.zeros((batch_size, height, width, 3), np.float32)
-            boxes = [transforms.centre_crop_box(*img.shape[:2], height, width) if crop else (0, 0, *img.shape[:2])
-                     for _, img in batch]
+            boxes = [input_box(img, height, width, crop) for _, img in batch]
             for k, (_, full) in enumerate(batch):
-                y0, x0, h, w = boxes[k]
-                net_in[k] = transforms.resize(full[y0:y0 + h, x0:x0 + w], height, width).astype(np.float32) / np.float32(255.0)
+                net_in[k] = network_input(full, height, width, crop)
             depth_net = predict(net_in)
             for k, (name, full) in enumerate(batch):
                 y0, x0, h, w = boxes[k]

@@ -161,6 +161,8 @@ def test_dynamic_batch_export_matches_jax(dynamic_export):
     assert not {"Shape", "Range", "Squeeze", "Unsqueeze"} & set(ops), ops
     # and the SCE blocks need no channel Gather (their multiplier-2 convs are split in two).
     assert ops["Resize"] == 5 and ops["Pad"] == 6 and "Gather" not in ops, ops
+    # and the tokens' dense layers are MatMuls (broadcast over the symbolic batch), not Einsums.
+    assert "Einsum" not in ops and ops["MatMul"] == 138, ops
     variables, _ = checkpoint.load_variables(ckpt)
     rng = np.random.default_rng(7)
     image = rng.uniform(0, 1, (BATCH, 3, H, W)).astype(np.float32)

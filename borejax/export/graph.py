@@ -42,6 +42,7 @@ from onnx import helper, numpy_helper
 
 __all__ = [
     "optimize",
+    "name_nodes",
     "fold_constants",
     "fold_batchnorm",
     "sink_transposes",
@@ -527,7 +528,10 @@ def _einsum_as_matmul(g: onnx.GraphProto, n: onnx.NodeProto, shapes, fresh) -> l
         return None
     size = {c: da[lhs.index(c)] for c in lhs}
     size.update({c: db[rhs.index(c)] for c in rhs if size.get(c) is None})
-    if any(size[c] is None for c in m_ax + k_ax + n_ax):
+    # Tokens times a weight matrix ("abcd,de->abce"): MatMul broadcasts the left operand's leading
+    # axes itself, so they may be symbolic (a dynamic batch) and need no Reshape.
+    broadcast = not batch and len(k_ax) == 1 and len(n_ax) == 1 and size[k_ax[0]] is not None
+    if not broadcast and any(size[c] is None for c in m_ax + k_ax + n_ax):
         return None
     nodes: list[onnx.NodeProto] = []
 
@@ -551,14 +555,14 @@ def _einsum_as_matmul(g: onnx.GraphProto, n: onnx.NodeProto, shapes, fresh) -> l
     a = transpose(n.input[0], lhs, "".join(batch + m_ax + k_ax))
     b = transpose(n.input[1], rhs, "".join(batch + k_ax + n_ax))
     keep = [0] * len(batch)  # Reshape's 0 copies a (possibly symbolic) batch dim
-    if len(m_ax) != 1 or len(k_ax) != 1:
+    if not broadcast and (len(m_ax) != 1 or len(k_ax) != 1):
         a = reshape(a, keep + [prod(m_ax), prod(k_ax)])
     if len(k_ax) != 1 or len(n_ax) != 1:
         b = reshape(b, keep + [prod(k_ax), prod(n_ax)])
     mm = fresh(n.output[0] + "_mm")
     nodes.append(helper.make_node("MatMul", [a, b], [mm]))
     res = mm
-    if len(m_ax) != 1 or len(n_ax) != 1:
+    if not broadcast and (len(m_ax) != 1 or len(n_ax) != 1):
         res = reshape(mm, keep + [size[c] for c in m_ax + n_ax])
     order = "".join(batch + m_ax + n_ax)
     perm = [order.index(c) for c in out]
@@ -1421,6 +1425,22 @@ def _fixed_point(out: onnx.ModelProto, max_rounds: int) -> None:
             break
 
 
+def name_nodes(graph: onnx.GraphProto) -> None:
+    """Give every unnamed node a unique name (``<op>_<k>``): profiles, TensorRT's layer names and
+    ``onnxruntime.quantization``'s ``nodes_to_exclude`` address nodes by name, and the passes above
+    create nodes without one."""
+    taken = {n.name for n in graph.node if n.name}
+    k = 0
+    for n in graph.node:
+        if n.name:
+            continue
+        while f"{n.op_type}_{k}" in taken:
+            k += 1
+        n.name = f"{n.op_type}_{k}"
+        taken.add(n.name)
+        k += 1
+
+
 def optimize(model: onnx.ModelProto, max_rounds: int = 20, *, expand_multiplier: bool = True) -> onnx.ModelProto:
     """All passes above to a fixed point, on a copy; value_info is re-inferred at the end."""
     out = onnx.ModelProto()
@@ -1439,6 +1459,7 @@ def optimize(model: onnx.ModelProto, max_rounds: int = 20, *, expand_multiplier:
     canonical_gelu(out)
     eliminate_dead(out)
     toposort(out.graph)
+    name_nodes(out.graph)
     # Domains the graph does not use are noise (and unknown ones trouble some parsers).
     used = {n.domain for n in out.graph.node} | {""}
     keep = [o for o in out.opset_import if o.domain in used or o.domain == "ai.onnx"]

@@ -76,14 +76,18 @@ def tensorrt_ops(path: str | os.PathLike | None = None) -> frozenset[str]:
                      if line.split("#", 1)[0].strip())
 
 
-def check_tensorrt_compat(model: onnx.ModelProto, allowed: frozenset[str] | None = None) -> list[str]:
+def check_tensorrt_compat(model: onnx.ModelProto, allowed: frozenset[str] | None = None, *,
+                          symmetric_int8: bool = True) -> list[str]:
     """Problems that would stop the TensorRT ONNX parser (empty list: none found).
 
     Checks the op types against the list, the opset, non-default domains and the per-op
     restrictions of onnx-tensorrt that an exporter can violate: Conv / ConvTranspose weights,
-    Slice / Squeeze / Unsqueeze axes, Pad pads, Resize scales and TopK's K must be constants; Pad
-    without an axes input and in constant / reflect / edge mode; Resize nearest / linear with a
-    supported coordinate transformation; Einsum without ellipsis.
+    Slice / Squeeze / Unsqueeze axes, Pad pads, Resize scales and TopK's K must be constants (Conv
+    weights may be a constant behind DequantizeLinear, or QuantizeLinear + DequantizeLinear: the
+    explicit-quantization forms); Pad without an axes input and in constant / reflect / edge mode;
+    Resize nearest / linear with a supported coordinate transformation; Einsum without ellipsis;
+    Q/DQ scales and zero points constant and, with ``symmetric_int8``, int8 with zero point 0
+    (TensorRT's only int8 quantization).
     """
     allowed = tensorrt_ops() if allowed is None else allowed
     problems = []
@@ -91,7 +95,17 @@ def check_tensorrt_compat(model: onnx.ModelProto, allowed: frozenset[str] | None
     if opset is None or opset > OPSET:
         problems.append(f"default-domain opset is {opset}; TensorRT 8.6 parses up to {OPSET}")
     g = model.graph
-    consts = {t.name for t in g.initializer} | {o for n in g.node if n.op_type == "Constant" for o in n.output}
+    inits = {t.name: t for t in g.initializer}
+    consts = set(inits) | {o for n in g.node if n.op_type == "Constant" for o in n.output}
+    producer = {o: n for n in g.node for o in n.output}
+
+    def constant(name: str) -> bool:  # a constant, possibly behind Q/DQ of constant parameters
+        n = producer.get(name)
+        if name in consts:
+            return True
+        return (n is not None and n.op_type in ("QuantizeLinear", "DequantizeLinear")
+                and all(i in consts for i in n.input[1:] if i) and constant(n.input[0]))
+
     for n in g.node:
         where = f"{n.op_type} node {n.name or n.output[0]!r}"
         if n.domain not in ("", "ai.onnx"):
@@ -99,8 +113,15 @@ def check_tensorrt_compat(model: onnx.ModelProto, allowed: frozenset[str] | None
             continue
         if n.op_type not in allowed:
             problems.append(f"{where}: op type not in the TensorRT list {_TRT_OPS_FILE.name}")
-        if n.op_type in ("Conv", "ConvTranspose") and n.input[1] not in consts:
+        if n.op_type in ("Conv", "ConvTranspose") and not constant(n.input[1]):
             problems.append(f"{where}: weights {n.input[1]!r} are not an initializer")
+        if n.op_type in ("QuantizeLinear", "DequantizeLinear"):
+            if not all(i in consts for i in n.input[1:] if i):
+                problems.append(f"{where}: scale / zero point are not constant")
+            elif symmetric_int8:
+                zp = inits.get(n.input[2]) if len(n.input) > 2 and n.input[2] else None
+                if zp is None or zp.data_type != onnx.TensorProto.INT8 or np.any(onnx.numpy_helper.to_array(zp)):
+                    problems.append(f"{where}: TensorRT takes int8 Q/DQ with zero point 0 only")
         if n.op_type == "Slice" and len(n.input) > 3 and n.input[3] and n.input[3] not in consts:
             problems.append(f"{where}: axes are not constant")
         if n.op_type in ("Squeeze", "Unsqueeze") and len(n.input) > 1 and n.input[1] not in consts:
@@ -259,8 +280,12 @@ def set_io_shapes(model: onnx.ModelProto, batch: int | str, height: int, width: 
 
 
 def ort_session(model: onnx.ModelProto | str | os.PathLike, *, threads: int | None = None,
-                level: str = "all", profile_prefix: str | None = None):
-    """An ONNX Runtime CPU session (``threads`` intra-op threads; ``level`` basic/extended/all)."""
+                level: str = "all", profile_prefix: str | None = None, spinning: bool = True):
+    """An ONNX Runtime CPU session (``threads`` intra-op threads; ``level`` basic/extended/all).
+
+    ``spinning=False`` stops idle intra-op threads from busy-waiting between runs: needed when
+    several sessions share one process (a benchmark interleaving them), where spinning threads of
+    one slow the others."""
     import onnxruntime as ort
 
     so = ort.SessionOptions()
@@ -273,6 +298,8 @@ def ort_session(model: onnx.ModelProto | str | os.PathLike, *, threads: int | No
         "extended": ort.GraphOptimizationLevel.ORT_ENABLE_EXTENDED,
         "all": ort.GraphOptimizationLevel.ORT_ENABLE_ALL,
     }[level]
+    if not spinning:
+        so.add_session_config_entry("session.intra_op.allow_spinning", "0")
     if profile_prefix:
         so.enable_profiling = True
         so.profile_file_prefix = profile_prefix
@@ -341,6 +368,11 @@ def save_atomic(model: onnx.ModelProto, path: str | os.PathLike) -> pathlib.Path
     return path
 
 
+def _listing(problems: list[str], most: int = 12) -> str:
+    more = f"\n  ... and {len(problems) - most} more" if len(problems) > most else ""
+    return "\n  ".join(problems[:most]) + more
+
+
 def _check_output_path(path: pathlib.Path) -> None:
     if path.suffix != ".onnx":
         raise ValueError(f"--output {path}: expected a file name ending in .onnx")
@@ -361,25 +393,43 @@ def export_depthnet(
     dynamic_batch: bool = False,
     batch_size: int = 1,
     fp16: bool = False,
+    int8: str | None = None,
+    calibration: str | os.PathLike | None = None,
+    calibration_frames: int = 32,
+    check_frames: int = 16,
+    calibration_method: str = "minmax",
+    int8_max_abs_rel: float = 0.01,
+    crop: bool = False,
+    gt_depth_scale: float = 5000.0,
     rtol: float = 1e-4,
     seed: int = 0,
     log: Callable[[str], None] | None = print,
+    progress: bool = True,
 ) -> dict[str, Any]:
-    """Export a DepthNet to ``output`` (and ``<stem>_fp16.onnx`` with ``fp16``) after the checks.
+    """Export a DepthNet to ``output`` (and ``<stem>_fp16.onnx`` with ``fp16``, ``<stem>_int8_<preset>.onnx``
+    with ``int8``) after the checks.
 
     Args:
       variables: DepthNet variables (``params``, ``batch_stats``).
       height, width: network input size, multiples of 32.
       dynamic_batch: symbolic batch dimension ``N``; otherwise the batch is ``batch_size``.
+      int8: a preset of ``borejax.export.quantize.PRESETS`` ("cpu", "tensorrt"): also write a QDQ
+        int8 copy, calibrated on ``calibration_frames`` frames of ``calibration`` (images, a video or
+        an SC-Depth root) with ``calibration_method``, and checked on ``check_frames`` others: its
+        AbsRel against float32 depth must be ≤ ``int8_max_abs_rel``.
+      crop, gt_depth_scale: how calibration frames are prepared (``borejax.infer --crop``) and the
+        png scale of a dataset root's GT depth.
       rtol: max element-wise relative error on depth, ONNX Runtime vs jitted JAX.
 
     Returns:
-      a report dict: paths, op counts, node count, parity errors, fp16 errors, timings.
+      a report dict: paths, op counts, node count, parity errors, fp16 / int8 accuracy, timings.
+      Each low-precision copy gets its accuracy as JSON beside it (``<copy stem>.json``).
 
     Raises:
-      ValueError for bad arguments (size, output path), ExportError when a check fails (nothing
-      is written then).
+      ValueError for bad arguments (size, output path, calibration data), ExportError when a check
+      fails (nothing is written then).
     """
+    from borejax.export import quantize
     from borejax.models import DepthNet
 
     say = log or (lambda _msg: None)
@@ -389,6 +439,21 @@ def export_depthnet(
         raise ValueError(f"--height/--width {height}x{width}: both must be positive multiples of 32")
     if batch_size < 1:
         raise ValueError(f"--batch-size {batch_size}: must be ≥ 1")
+    if int8 is not None and int8 not in quantize.PRESETS:
+        raise ValueError(f"--int8 {int8}: expected one of {', '.join(quantize.PRESETS)}")
+    if int8 is not None and calibration is None:
+        raise ValueError("--int8 needs --calibration PATH (a folder of images, a video or an SC-Depth dataset root)")
+    if calibration_method not in quantize.CALIBRATION_METHODS:
+        raise ValueError(f"--calibration-method {calibration_method}: expected one of "
+                         f"{', '.join(quantize.CALIBRATION_METHODS)}")
+    if not int8_max_abs_rel > 0:
+        raise ValueError(f"--int8-max-abs-rel {int8_max_abs_rel}: must be > 0")
+    frames = None
+    if calibration is not None:
+        frames = quantize.frames_for_quantization(calibration, height, width, calibration_frames=calibration_frames,
+                                                  check_frames=check_frames, crop=crop, depth_scale=gt_depth_scale)
+        say(f"calibration data {frames.source}: {len(frames.calibration)} calibration frames, "
+            f"{len(frames.check)} held-out check frames" + (" with GT depth" if frames.check_gt else ""))
     model = DepthNet(encoder=encoder)
     fn = depth_graph_fn(model, variables)
     report: dict[str, Any] = {"output": str(output), "opset": OPSET, "height": height, "width": width,
@@ -409,7 +474,7 @@ def export_depthnet(
         raise ExportError(f"onnx.checker rejected the exported graph: {exc}") from exc
     problems = check_tensorrt_compat(onnx_model)
     if problems:
-        raise ExportError("graph is not TensorRT-parseable:\n  " + "\n  ".join(problems))
+        raise ExportError("graph is not TensorRT-parseable:\n  " + _listing(problems))
     report["op_counts"] = graph_opt.op_counts(onnx_model)
     report["nodes"] = len(onnx_model.graph.node)
 
@@ -435,23 +500,71 @@ def export_depthnet(
         raise ExportError(f"onnxruntime and JAX disagree: max relative depth error {err['max_rel']:.3e} "
                           f"> {rtol:g}; the file was not written")
 
-    fp16_model = None
+    copies: list[tuple[str, onnx.ModelProto, dict]] = []  # (name suffix, graph, accuracy)
     if fp16:
         fp16_model = to_float16(onnx_model)
         onnx.checker.check_model(fp16_model, full_check=True)
+        problems = check_tensorrt_compat(fp16_model)
+        if problems:
+            raise ExportError("the float16 graph is not TensorRT-parseable:\n  " + _listing(problems))
         depth_16 = run_onnx(fp16_model, image)
         if not np.isfinite(depth_16).all():
             raise ExportError("the float16 copy produced non-finite depth; it was not written")
         report["fp16_vs_fp32"] = relative_error(depth_16, depth_ort)
         e = report["fp16_vs_fp32"]
         say(f"float16 copy vs float32: max rel {e['max_rel']:.2e}, mean rel {e['mean_rel']:.2e}")
+        acc = quantize.accuracy(fp16_model, onnx_model, frames) if frames is not None else {
+            "source": "random images (no --calibration)", "frames": int(len(image)), "finite": True,
+            "vs_fp32": quantize.depth_agreement(depth_16, depth_ort)}
+        copies.append(("_fp16", fp16_model, {"precision": "fp16", **acc}))
+    if int8 is not None:
+        t0 = time.perf_counter()
+        say(f"int8 ({int8} preset, {calibration_method} calibration) on {len(frames.calibration)} frames...")
+        int8_model = quantize.quantize_int8(onnx_model, frames.calibration, int8, method=calibration_method,
+                                            progress=progress)
+        try:
+            onnx.checker.check_model(int8_model, full_check=True)
+        except onnx.checker.ValidationError as exc:
+            raise ExportError(f"onnx.checker rejected the int8 graph: {exc}") from exc
+        # The cpu preset's uint8 Q/DQ are for onnxruntime; its other ops must still parse.
+        problems = check_tensorrt_compat(int8_model, symmetric_int8=int8 == "tensorrt")
+        if problems:
+            raise ExportError("the int8 graph is not TensorRT-parseable:\n  " + _listing(problems))
+        acc = quantize.accuracy(int8_model, onnx_model, frames, level=quantize.PRESETS[int8].check_level)
+        report["int8_s"] = time.perf_counter() - t0
+        if not acc["finite"]:
+            raise ExportError("the int8 copy produced non-finite depth; nothing was written")
+        e = acc["vs_fp32"]
+        say(f"int8 copy vs float32 on {acc['frames']} held-out frames: AbsRel {e['abs_rel']:.4f}, "
+            f"delta1 {e['delta1']:.4f}")
+        if e["abs_rel"] > int8_max_abs_rel:
+            raise ExportError(
+                f"the int8 copy's depth is off float32's by AbsRel {e['abs_rel']:.4f} on {acc['frames']} held-out "
+                f"frames, over --int8-max-abs-rel {int8_max_abs_rel:g}; nothing was written (try "
+                f"--calibration-method, more --calibration-frames, or frames closer to the deployment's)")
+        copies.append((f"_int8_{int8}", int8_model, {
+            "precision": "int8", "preset": int8, "calibration_method": calibration_method,
+            "calibration_frames": int(len(frames.calibration)), "max_abs_rel": int8_max_abs_rel,
+            "op_counts": graph_opt.op_counts(int8_model), **acc}))
 
     save_atomic(onnx_model, output)
     report["bytes"] = output.stat().st_size
     say(f"wrote {output} ({report['bytes'] / 2**20:.1f} MiB, {report['nodes']} nodes)")
-    if fp16_model is not None:
-        fp16_path = output.with_name(output.stem + "_fp16.onnx")
-        save_atomic(fp16_model, fp16_path)
-        report["fp16_output"] = str(fp16_path)
-        say(f"wrote {fp16_path}")
+    for suffix, copy, acc in copies:
+        path = output.with_name(output.stem + suffix + ".onnx")
+        save_atomic(copy, path)
+        acc = {"file": path.name, "fp32_file": output.name, **acc}
+        _write_json_atomic(path.with_suffix(".json"), acc)
+        key = suffix.lstrip("_").split("_")[0]
+        report[f"{key}_output"] = str(path)
+        report[f"{key}_accuracy"] = acc
+        say(f"wrote {path} ({path.stat().st_size / 2**20:.1f} MiB) and {path.with_suffix('.json').name}")
     return report
+
+
+def _write_json_atomic(path: pathlib.Path, payload: dict) -> None:
+    import json
+
+    from borejax.data.io import write_text
+
+    write_text(path, json.dumps(payload, indent=2, sort_keys=True) + "\n")
