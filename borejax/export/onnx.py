@@ -541,7 +541,7 @@ def export_depthnet(
             raise ExportError(
                 f"the int8 copy's depth is off float32's by AbsRel {e['abs_rel']:.4f} on {acc['frames']} held-out "
                 f"frames, over --int8-max-abs-rel {int8_max_abs_rel:g}; nothing was written (try "
-                f"--calibration-method, more --calibration-frames, or frames closer to the deployment's)")
+                f"--calibration-method percentile, more --calibration-frames, or frames closer to the deployment's)")
         copies.append((f"_int8_{int8}", int8_model, {
             "precision": "int8", "preset": int8, "calibration_method": calibration_method,
             "calibration_frames": int(len(frames.calibration)), "max_abs_rel": int8_max_abs_rel,

@@ -7,11 +7,13 @@
   calibration frames and held-out check frames (never the same frame);
 - **a preset** (:data:`PRESETS`): ``tensorrt`` (symmetric int8 activations, per-channel symmetric
   weights, Q/DQ only on the inputs of Conv and MatMul: TensorRT's explicit quantization) or ``cpu``
-  (uint8 activations and int8 weights, which ONNX Runtime's x86 and ARM kernels fuse into
-  QLinearConv / QLinearMatMul);
+  (uint8 activations and 7-bit int8 weights, which ONNX Runtime's x86 and ARM kernels fuse into
+  QLinearConv / MatMulIntegerToFloat);
 - **what stays in float**: LayerNormalization, Softmax, GELU and every element-wise op are never
-  quantized (only Conv and weight MatMuls are), and :func:`float_tail_nodes` (the convolutions
-  after the last upsampling) stay float: their error is not averaged away by later layers (docs/export.md has the measurements);
+  quantized (only Conv and weight MatMuls are; :func:`activation_matmuls`, the attention's
+  products, stay float), and :func:`float_tail_nodes` (the convolutions after the last
+  upsampling) stay float: their error is not averaged away by later layers (docs/export.md has
+  the measurements);
 - **the gate**: :func:`accuracy` compares int8 depth with float32 depth on the check frames,
   and ``export_depthnet`` refuses to write a file whose AbsRel against float32 is over the limit.
 """
@@ -33,6 +35,8 @@ __all__ = [
     "Int8Preset",
     "frames_for_quantization",
     "quantize_int8",
+    "float_tail_nodes",
+    "activation_matmuls",
     "depth_agreement",
     "accuracy",
 ]
@@ -48,21 +52,23 @@ class Int8Preset:
     activation_type: str  # "uint8" or "int8"
     activation_symmetric: bool
     # Ops whose outputs get no Q/DQ. ONNX Runtime fuses DQ→Conv→Q into QLinearConv, and
-    # DQ→MatMul with a float output into MatMulIntegerToFloat (faster here than QLinearMatMul and a
-    # DQ: 1.16x against 1.09x over float32); TensorRT wants Q/DQ on inputs only.
+    # DQ→MatMul with a float output into MatMulIntegerToFloat (one kernel, where QLinearMatMul
+    # needs a DQ after it); TensorRT wants Q/DQ on inputs only.
     float_output_ops: tuple[str, ...]
     # Weights as float + Q + DQ (the form TensorRT 8.6 folds) instead of int8 + DQ.
     weight_qdq_pair: bool
     # Biases as int32 + DQ (ONNX Runtime's fused kernels take them); TensorRT keeps float biases.
     quantize_bias: bool
     # 7-bit weights: x86 int8 kernels without VNNI (AVX2, AVX-512F) add u8 x s8 products in pairs
-    # into int16 with saturation, which 8-bit weights overflow (AbsRel 0.043 against float32 on
-    # an AVX2 host, 0.005 with the same graph's Q/DQ computed exactly).
+    # into int16 with saturation, which 8-bit weights overflow (docs/export.md has the error).
     reduce_range: bool
     # Accuracy is checked as the target computes: ORT's fused int8 kernels ("all"), or the Q/DQ
     # arithmetic done exactly ("basic": TensorRT accumulates int8 products in int32).
     check_level: str
     description: str
+    # The attention's activation x activation MatMuls quantized too (both inputs calibrated).
+    activation_matmuls: bool = False
+    op_types: tuple[str, ...] = ("Conv", "MatMul")  # the op types that get Q/DQ
 
 
 PRESETS: dict[str, Int8Preset] = {
@@ -190,10 +196,9 @@ def frames_for_quantization(
 
 def float_tail_nodes(model: onnx.ModelProto) -> list[str]:
     """The Conv / MatMul nodes after the graph's last Resize: the decoder's full-resolution stage
-    and the disparity head. They stay float in both presets: on the default run's weights keeping
-    them float cuts the int8 copy's AbsRel against float32 from 0.0100 to 0.0042 at no cost in
-    speed (few channels at full resolution: int8 gains little there, and the Q/DQ of their large
-    tensors costs what it gains). See docs/export.md."""
+    and the disparity head. They stay float in both presets: their error reaches depth with no
+    later layer to average it away, and at few channels and full resolution int8 gains little
+    while the Q/DQ of their large tensors costs what it gains (docs/export.md: the figures)."""
     nodes = list(model.graph.node)
     last_resize = max((i for i, n in enumerate(nodes) if n.op_type == "Resize"), default=-1)
     return [n.name for n in nodes[last_resize + 1:] if n.op_type in ("Conv", "MatMul")]
@@ -201,9 +206,8 @@ def float_tail_nodes(model: onnx.ModelProto) -> list[str]:
 
 def activation_matmuls(model: onnx.ModelProto) -> list[str]:
     """MatMul nodes whose second input is not a weight: the attention's token products. They stay
-    float (``onnxruntime.quantization``'s ``MatMulConstBOnly`` applies to its QOperator format only,
-    so QDQ needs them excluded by name): on a DepthNet fitted for a few dozen steps, quantizing one
-    of them alone moved depth by AbsRel 0.05 against float32."""
+    float unless the preset says otherwise (``onnxruntime.quantization``'s ``MatMulConstBOnly``
+    applies to its QOperator format only, so QDQ needs them excluded by name)."""
     inits = {t.name for t in model.graph.initializer}
     return [n.name for n in model.graph.node if n.op_type == "MatMul" and n.input[1] not in inits]
 
@@ -280,9 +284,11 @@ def quantize_int8(
     with tempfile.TemporaryDirectory(prefix="borejax-int8-") as tmp:
         src, dst = _ort_basic(model, pathlib.Path(tmp)), pathlib.Path(tmp) / "int8.onnx"
         basic = onnx.load(str(src))
-        skip = list(float_tail_nodes(basic) if exclude is None else exclude) + activation_matmuls(basic)
+        skip = list(float_tail_nodes(basic) if exclude is None else exclude)
+        if not p.activation_matmuls:
+            skip += activation_matmuls(basic)
         quantize_static(
-            str(src), str(dst), Reader(), quant_format=QuantFormat.QDQ, op_types_to_quantize=["Conv", "MatMul"],
+            str(src), str(dst), Reader(), quant_format=QuantFormat.QDQ, op_types_to_quantize=list(p.op_types),
             per_channel=True, reduce_range=p.reduce_range,
             activation_type=QuantType.QUInt8 if p.activation_type == "uint8" else QuantType.QInt8,
             weight_type=QuantType.QInt8, nodes_to_exclude=skip,
@@ -328,7 +334,7 @@ def depth_agreement(depth: np.ndarray, ref: np.ndarray) -> dict[str, float]:
 
 
 _LEVELS = {
-    "all": "onnxruntime CPU with all graph optimizations (its fused int8 kernels on this host)",
+    "all": "onnxruntime CPU with all graph optimizations (its fused kernels on this host)",
     "basic": "onnxruntime CPU with basic graph optimizations (Q/DQ computed exactly, as TensorRT's "
              "int8 kernels accumulate in int32)",
 }
@@ -350,6 +356,7 @@ def accuracy(copy: onnx.ModelProto, fp32: onnx.ModelProto, frames: QuantFrames, 
     if not np.isfinite(got).all():
         return {"finite": False, "frames": len(frames.check), "source": frames.source}
     report: dict[str, Any] = {"finite": True, "frames": len(frames.check), "source": frames.source,
+                              "check_names": list(frames.check_names),
                               "checked_with": _LEVELS[level], "vs_fp32": depth_agreement(got, ref)}
     if frames.check_gt is not None:
         from borejax.metrics import depth_errors

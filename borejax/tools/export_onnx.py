@@ -1,13 +1,19 @@
 """Export a borejax DepthNet checkpoint to ONNX (opset 17) for ONNX Runtime and TensorRT.
 
-Example::
+Examples::
 
     python tools/export_onnx.py --checkpoint runs/nyu --height 256 --width 320 \\
         --output depthnet_256x320.onnx --dynamic-batch --fp16
+    python tools/export_onnx.py --checkpoint runs/nyu --height 256 --width 320 \\
+        --output depthnet_256x320.onnx --int8 tensorrt --calibration data/nyu
 
 Reads a borejax checkpoint (``borejax.checkpoint`` folder, training workdir, or
 ``tools/convert_checkpoint.py`` output). Writes ``--output`` (one self-contained .onnx file,
-weights inside) and with ``--fp16`` also ``<output stem>_fp16.onnx``. Graph: input ``image``
+weights inside), with ``--fp16`` also ``<output stem>_fp16.onnx``, with ``--int8 PRESET`` also
+``<output stem>_int8_<PRESET>.onnx`` (QDQ, calibrated on frames of ``--calibration``), each copy
+with a JSON of its depth against float32 on held-out frames beside it; an int8 copy off float32 by
+more than ``--int8-max-abs-rel`` (AbsRel, default 0.01) is refused and nothing is written
+(docs/export.md: what stays float and why). Graph: input ``image``
 float32 (N, 3, H, W) RGB in [0, 1] (ImageNet normalisation is inside), output ``depth`` float32
 (N, 1, H, W). Before anything is written the graph passes ``onnx.checker``, uses only ops that
 TensorRT 8.6 / 10 parse (``borejax/export/tensorrt_ops.txt``) and matches the JAX model in ONNX
@@ -30,9 +36,11 @@ def build_parser() -> argparse.ArgumentParser:
         prog="tools/export_onnx.py",
         description="Export a DepthNet checkpoint to a checked ONNX file (opset 17): input 'image' "
                     "(N,3,H,W) RGB [0,1], output 'depth' (N,1,H,W). Reads --checkpoint; writes "
-                    "--output (and <stem>_fp16.onnx with --fp16).",
-        epilog="example: python tools/export_onnx.py --checkpoint runs/nyu --height 256 --width 320 "
-               "--output depthnet.onnx --dynamic-batch",
+                    "--output, and <stem>_fp16.onnx with --fp16, <stem>_int8_<preset>.onnx with --int8, "
+                    "each copy with its accuracy against float32 in a .json beside it.",
+        epilog="examples: python tools/export_onnx.py --checkpoint runs/nyu --height 256 --width 320 "
+               "--output depthnet.onnx --dynamic-batch; add --int8 cpu --calibration DIR for an int8 copy "
+               "(DIR: images, a video or an SC-Depth dataset root).",
     )
     p.add_argument("--checkpoint", required=True, help="borejax checkpoint folder or training workdir")
     p.add_argument("--height", type=int, required=True, help="input height, a multiple of 32")

@@ -7,8 +7,8 @@ no decoding, resizing or copies to disk), median over the iterations after warm-
 Runtime sessions are timed interleaved (a round runs each once, in turn) with intra-op thread
 spinning off: spinning threads of one session slow the others in the same process. The graphs
 are made as ``tools/export_onnx.py --dynamic-batch --int8 ... --fp16`` makes them, from a
-**trained** checkpoint (``--checkpoint``, default the default run's ``runs/default``; random
-weights give near-constant depth, which hides quantization error), calibrated on 32 frames of
+**trained** checkpoint (``--checkpoint``, default the default run's ``runs/default``: int8 error
+depends on the weights, so it is measured on those users ship), calibrated on 32 frames of
 ``--calibration`` (default the built-in synthetic dataset) and checked on 16 held-out ones
 (its validation scenes): AbsRel and δ1 against float32 depth, AbsRel against GT. The int8
 ``tensorrt`` graph is for TensorRT; its ONNX Runtime time is listed for completeness (ORT runs
@@ -118,7 +118,8 @@ def add_arguments(p) -> None:
 
 
 def int8_variants() -> dict:
-    """name → (preset, nodes kept float): the cpu preset with its choices undone one at a time."""
+    """name → (preset, nodes kept float, calibration method): the cpu preset with its choices
+    undone one at a time, then the alternatives tried against it."""
     import dataclasses
 
     from borejax.export import quantize
@@ -126,10 +127,15 @@ def int8_variants() -> dict:
     cpu = quantize.PRESETS["cpu"]
     plain = dataclasses.replace(cpu, reduce_range=False, float_output_ops=())
     return {
-        "int8 u8s8, all quantized": (plain, []),
-        "int8 s8s8, all quantized": (dataclasses.replace(plain, activation_type="int8", activation_symmetric=True), []),
-        "+ 7-bit weights": (dataclasses.replace(cpu, float_output_ops=()), []),
-        "+ float tail": (dataclasses.replace(cpu, float_output_ops=()), None),
+        "int8 u8s8, all quantized": (dataclasses.replace(plain, activation_matmuls=True), [], "minmax"),
+        "int8 s8s8, all quantized": (dataclasses.replace(plain, activation_type="int8", activation_symmetric=True,
+                                                         activation_matmuls=True), [], "minmax"),
+        "+ 7-bit weights": (dataclasses.replace(cpu, float_output_ops=(), activation_matmuls=True), [], "minmax"),
+        "+ float tail": (dataclasses.replace(cpu, float_output_ops=(), activation_matmuls=True), None, "minmax"),
+        "+ float attention products": (dataclasses.replace(cpu, float_output_ops=()), None, "minmax"),
+        "cpu, residual Adds in int8 too": (dataclasses.replace(cpu, op_types=("Conv", "MatMul", "Add")), None, "minmax"),
+        "cpu, percentile calibration": (cpu, None, "percentile"),
+        "cpu, entropy calibration": (cpu, None, "entropy"),
     }
 
 
@@ -226,8 +232,11 @@ def run(args=None) -> dict:
             acc[name] = quantize.accuracy(graphs[name], fp32, frames, level=level, threads=THREADS)
         variants = []
         if getattr(args, "int8_variants", False) and (height, width) == sizes[0]:
-            for name, (preset, exclude) in int8_variants().items():
-                graphs[name] = quantize.quantize_int8(fp32, frames.calibration, preset, exclude=exclude, progress=False)
+            for name, (preset, exclude, method) in int8_variants().items():
+                t0 = time.perf_counter()
+                graphs[name] = quantize.quantize_int8(fp32, frames.calibration, preset, exclude=exclude,
+                                                      method=method, progress=False)
+                made_s[name] = time.perf_counter() - t0
                 acc[name] = quantize.accuracy(graphs[name], fp32, frames, level="all", threads=THREADS)
                 exact = quantize.accuracy(graphs[name], fp32, frames, level="basic", threads=THREADS)
                 acc[name]["exact_qdq_abs_rel"] = exact["vs_fp32"]["abs_rel"]
@@ -284,7 +293,8 @@ def run(args=None) -> dict:
     tmp_dir.cleanup()
     columns = [("size", "size"), ("batch", "batch"), ("benchmark", "engine"), ("precision", "precision"),
                ("value", "ms/batch"), ("speedup_vs_fp32_ort", "vs fp32 ORT"), ("abs_rel_vs_fp32", "AbsRel vs fp32"),
-               ("delta1_vs_fp32", "δ1 vs fp32"), ("gt_abs_rel", "AbsRel vs GT"), ("roofline_fraction", "of fp32 peak")]
+               ("delta1_vs_fp32", "δ1 vs fp32"), ("gt_abs_rel", "AbsRel vs GT"), ("roofline_fraction", "of fp32 peak"),
+               ("made_s", "made in, s")]
     if any(r["exact_qdq_abs_rel"] is not None for r in rows):
         columns.insert(7, ("exact_qdq_abs_rel", "AbsRel vs fp32, exact Q/DQ"))
     notes = [f"weights: {weights}; int8 calibrated on {len(frames.calibration)} frames of {calibration}, "
