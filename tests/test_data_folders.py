@@ -1,6 +1,7 @@
 """borejax.data.folders / testsets: SC-Depth layout, bad input, NYUv2 / KITTI / iBims-1 loaders on
 tiny files the tests write themselves."""
 
+import os
 import pathlib
 
 import cv2
@@ -284,3 +285,29 @@ def test_eval_split_errors(tmp_path):
         list(eval_batches(tmp_path, "bogus", height=4, width=4, batch_size=1))
     with pytest.raises(DataError, match="needs split_file"):
         list(eval_batches(tmp_path, "kitti_eigen", height=4, width=4, batch_size=1))
+
+
+def test_files_written_through_a_temporary_name_get_the_umask_mode(tmp_path):
+    """mkstemp / mkdtemp make 0600 / 0700; what borejax writes and renames must be as readable as a
+    plainly written file (an ONNX file copied to a board, a dataset shared by a container)."""
+    from borejax.data import io as dio
+    from borejax.export.onnx import save_atomic
+    from onnx import TensorProto, helper
+
+    old = os.umask(0o022)
+    try:
+        dio.write_text(tmp_path / "a.txt", "x\n")
+        with dio.atomic_directory(tmp_path / "d") as d:
+            (d / "f").write_text("y")
+        g = helper.make_graph([helper.make_node("Identity", ["x"], ["y"])], "g",
+                              [helper.make_tensor_value_info("x", TensorProto.FLOAT, [1])],
+                              [helper.make_tensor_value_info("y", TensorProto.FLOAT, [1])])
+        save_atomic(helper.make_model(g), tmp_path / "m.onnx")
+        os.umask(0o077)
+        dio.write_text(tmp_path / "private.txt", "z\n")
+    finally:
+        os.umask(old)
+    assert (tmp_path / "a.txt").stat().st_mode & 0o777 == 0o644
+    assert (tmp_path / "d").stat().st_mode & 0o777 == 0o755
+    assert (tmp_path / "m.onnx").stat().st_mode & 0o777 == 0o644
+    assert (tmp_path / "private.txt").stat().st_mode & 0o777 == 0o600  # the umask is honoured, not replaced

@@ -109,10 +109,22 @@ def format_matrix(rows: np.ndarray) -> str:
     return "".join(" ".join(f"{v:.9g}" for v in row) + "\n" for row in rows)
 
 
+def umask_mode(directory: bool = False) -> int:
+    """The mode ``open`` / ``mkdir`` give under this process's umask. ``mkstemp`` and ``mkdtemp``
+    make 0600 / 0700, so a file written through them and renamed would be unreadable by other
+    users (a service on the board, a container) where a plainly written one is not."""
+    mask = 0o022
+    with contextlib.suppress(OSError, ValueError, StopIteration):  # Linux ≥ 4.7 reports it without changing it
+        line = next(x for x in pathlib.Path("/proc/self/status").read_text().splitlines() if x.startswith("Umask:"))
+        mask = int(line.split()[1], 8)
+    return (0o777 if directory else 0o666) & ~mask
+
+
 def _write_bytes(path: pathlib.Path, data: bytes) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
+        os.fchmod(fd, umask_mode())
         with os.fdopen(fd, "wb") as f:
             f.write(data)
         os.replace(tmp, path)
@@ -164,6 +176,7 @@ def atomic_directory(final: PathLike, overwrite: bool = False) -> Iterator[pathl
     final.parent.mkdir(parents=True, exist_ok=True)
     tmp = pathlib.Path(tempfile.mkdtemp(prefix=f".{final.name}.", suffix=".partial", dir=final.parent))
     try:
+        os.chmod(tmp, umask_mode(directory=True))
         yield tmp
         if final.exists():
             old = final.with_name(f".{final.name}.old-{os.getpid()}")

@@ -356,7 +356,10 @@ def to_float16(model: onnx.ModelProto, keep_float32_ops: tuple[str, ...] = FP16_
 def save_atomic(model: onnx.ModelProto, path: str | os.PathLike) -> pathlib.Path:
     """Write one self-contained .onnx file via a temporary name in the same folder, then rename."""
     path = pathlib.Path(path)
+    from borejax.data.io import umask_mode
+
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    os.fchmod(fd, umask_mode())  # mkstemp's 0600 would follow the file to the board
     os.close(fd)
     try:
         onnx.save_model(model, tmp, save_as_external_data=False)
