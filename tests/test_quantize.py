@@ -69,6 +69,29 @@ def test_frames_from_an_image_folder_are_prepared_as_inference_does(tmp_path):
         assert not any(np.array_equal(c, x) for x in fr.calibration)
 
 
+def test_frames_from_a_video_are_spread_over_it_and_disjoint(tmp_path):
+    from borejax.infer import iter_frames, network_input
+
+    video = tmp_path / "clip.avi"
+    writer = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"MJPG"), 10, (80, 48))
+    assert writer.isOpened()
+    for k in range(12):  # each frame a different flat grey, so frames can be told apart after decoding
+        writer.write(np.full((48, 80, 3), 20 * k, np.uint8))
+    writer.release()
+    fr = quantize.frames_for_quantization(video, *SIZE, calibration_frames=4, check_frames=2)
+    assert fr.calibration.shape == (4, 3, *SIZE) and fr.check.shape == (2, 3, *SIZE) and fr.check_gt is None
+    decoded = [network_input(img, *SIZE).transpose(2, 0, 1) for _, img in iter_frames(video)]
+
+    def which(x):
+        return int(np.argmin([np.abs(x - d).mean() for d in decoded]))
+
+    calib, check = [which(x) for x in fr.calibration], [which(x) for x in fr.check]
+    assert not set(calib) & set(check) and len(set(calib + check)) == 6
+    assert min(calib + check) <= 1 and max(calib + check) >= 10  # the whole clip, not its start
+    for x, k in zip(fr.check, check):
+        np.testing.assert_array_equal(x, decoded[k])  # prepared as inference prepares a frame
+
+
 def test_frames_from_a_dataset_root_check_on_validation_scenes_with_gt(tiny_root):
     fr = quantize.frames_for_quantization(tiny_root, *SIZE, calibration_frames=5, check_frames=3)
     assert len(fr.calibration) == 5 and len(fr.check) == 3
