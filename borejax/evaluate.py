@@ -32,7 +32,6 @@ workdir is evaluated at its validation size by default, as ``borejax.infer`` run
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import pathlib
 import sys
@@ -231,7 +230,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     from borejax import metrics
     from borejax.data import DataError
-    from borejax.data.io import write_text
+    from borejax.data.io import write_json
     from borejax.infer import UserError, load_depthnet
 
     args = build_parser().parse_args(argv)
@@ -288,7 +287,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         }
         if const:
             record["constant_prediction"] = _json_numbers(const)
-        write_text(json_path, json.dumps(record, indent=2) + "\n")
+        write_json(json_path, record)
         print(f"wrote {json_path}")
     return 0
 

@@ -448,12 +448,6 @@ def format_row(stage: str, epoch: int, values: dict) -> str:
 # --------------------------------------------------------------------------------------------
 # one stage
 
-def _write_json_atomic(path: pathlib.Path, obj: dict) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(obj, indent=2))
-    os.replace(tmp, path)
-
-
 def run_stage(stage: str, config, workdir: pathlib.Path, root: pathlib.Path, mesh, logger: Logger,
               init: dict) -> dict:
     """Trains one stage to its end (resuming from its latest checkpoint) and returns its summary.
@@ -595,7 +589,9 @@ def run_stage(stage: str, config, workdir: pathlib.Path, root: pathlib.Path, mes
                "seconds_this_run": elapsed, "compiles": sharded.cache_size()}
     mngr.close()
     if pid == 0:
-        _write_json_atomic(done_file, summary)
+        from borejax.data.io import write_json  # cv2 behind it: not at import time
+
+        write_json(done_file, summary)
     return summary
 
 

@@ -5,11 +5,12 @@ nothing is ever left half-written."""
 from __future__ import annotations
 
 import contextlib
+import json
 import os
 import pathlib
 import shutil
 import tempfile
-from typing import Iterator, Sequence
+from typing import Any, Iterator, Sequence
 
 import cv2
 import numpy as np
@@ -107,6 +108,11 @@ def format_matrix(rows: np.ndarray) -> str:
     """Text of a 2-D array, one row per line, fixed %.9g formatting (deterministic bytes)."""
     rows = np.atleast_2d(np.asarray(rows, dtype=np.float64))
     return "".join(" ".join(f"{v:.9g}" for v in row) + "\n" for row in rows)
+
+
+def write_json(path: PathLike, obj: Any, *, sort_keys: bool = False) -> None:
+    """Write ``obj`` as indented JSON (and a final newline) through a temporary file and a rename."""
+    write_text(path, json.dumps(obj, indent=2, sort_keys=sort_keys) + "\n")
 
 
 def umask_mode(directory: bool = False) -> int:

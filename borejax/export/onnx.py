@@ -432,6 +432,7 @@ def export_depthnet(
       ValueError for bad arguments (size, output path, calibration data), ExportError when a check
       fails (nothing is written then).
     """
+    from borejax.data.io import write_json
     from borejax.export import quantize
     from borejax.models import DepthNet
 
@@ -557,17 +558,9 @@ def export_depthnet(
         path = output.with_name(output.stem + suffix + ".onnx")
         save_atomic(copy, path)
         acc = {"file": path.name, "fp32_file": output.name, **acc}
-        _write_json_atomic(path.with_suffix(".json"), acc)
+        write_json(path.with_suffix(".json"), acc, sort_keys=True)
         key = suffix.lstrip("_").split("_")[0]
         report[f"{key}_output"] = str(path)
         report[f"{key}_accuracy"] = acc
         say(f"wrote {path} ({path.stat().st_size / 2**20:.1f} MiB) and {path.with_suffix('.json').name}")
     return report
-
-
-def _write_json_atomic(path: pathlib.Path, payload: dict) -> None:
-    import json
-
-    from borejax.data.io import write_text
-
-    write_text(path, json.dumps(payload, indent=2, sort_keys=True) + "\n")

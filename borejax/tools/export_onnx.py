@@ -24,7 +24,6 @@ written under a temporary name and renamed. ``--report FILE`` stores the checks 
 from __future__ import annotations
 
 import argparse
-import json
 import pathlib
 import sys
 from typing import Sequence
@@ -110,9 +109,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     if args.report:
-        from borejax.data.io import write_text
+        from borejax.data.io import write_json
 
-        write_text(args.report, json.dumps(report, indent=2, sort_keys=True) + "\n")
+        write_json(args.report, report, sort_keys=True)
     return 0
 
 
