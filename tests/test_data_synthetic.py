@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from borejax.data import DataError
+from borejax.data import render, rooms
 from borejax.data import synthetic as S
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
@@ -41,7 +42,7 @@ def test_layout(dataset):
     val = (dataset / "training" / "val.txt").read_text().split()
     assert train == ["scene_000", "scene_001", "scene_002"] and val == ["scene_003", "scene_004"]
     assert (dataset / ".complete").is_file()
-    assert (dataset / "classes.txt").read_text().split() == list(S.CLASS_NAMES)
+    assert (dataset / "classes.txt").read_text().split() == list(rooms.CLASS_NAMES)
     for name in train + val:
         scene = dataset / "training" / name
         frames = sorted(scene.glob("*.png"))
@@ -49,7 +50,7 @@ def test_layout(dataset):
         for sub in ("depth", "label", "pseudo_depth"):
             assert sorted(p.name for p in (scene / sub).glob("*.png")) == [p.name for p in frames]
         K = np.loadtxt(scene / "cam.txt")
-        np.testing.assert_allclose(K, S.nyu_like_intrinsics(128, 160), rtol=1e-8)
+        np.testing.assert_allclose(K, rooms.nyu_like_intrinsics(128, 160), rtol=1e-8)
         poses = np.loadtxt(scene / "poses.txt")
         assert poses.shape == (12, 12)
         rot = poses.reshape(12, 3, 4)[:, :, :3]
@@ -76,18 +77,18 @@ def test_same_seed_byte_identical(dataset, tmp_path):
     for rel in files_a:
         assert filecmp.cmp(dataset / rel, out / rel, shallow=False), rel
     # A different seed really changes the content.
-    other = S.make_scene((4, 0, 0), 12)
-    same = S.make_scene((3, 0, 0), 12)
+    other = rooms.make_scene((4, 0, 0), 12)
+    same = rooms.make_scene((3, 0, 0), 12)
     assert not np.allclose(other.c2w, same.c2w)
 
 
 def test_pose_convention_matches_golden(golden):
     """euler_pose_matrix is the lineage's pose_vec2mat (R = Rx·Ry·Rz); pose_vector inverts it."""
     g = golden("losses_sc_depth.npz")
-    mats = S.euler_pose_matrix(g["pose_0"].astype(np.float64))
+    mats = rooms.euler_pose_matrix(g["pose_0"].astype(np.float64))
     np.testing.assert_allclose(mats, g["warp_pose_mat"], atol=2e-7)
     for vec in g["pose_0"].astype(np.float64):
-        np.testing.assert_allclose(S.pose_vector(S.euler_pose_matrix(vec)), vec, atol=1e-12)
+        np.testing.assert_allclose(rooms.pose_vector(rooms.euler_pose_matrix(vec)), vec, atol=1e-12)
 
 
 def _warp_numpy(K, depth_t, img_r, depth_r, T):
@@ -119,7 +120,7 @@ def test_warp_with_gt_reproduces_target(dataset, scene, t):
     img_t, depth_t = _rgb(folder / f"{t:06d}.png"), _depth(folder / "depth" / f"{t:06d}.png")
     for r in (t + 1, t - 1):
         img_r, depth_r = _rgb(folder / f"{r:06d}.png"), _depth(folder / "depth" / f"{r:06d}.png")
-        T = S.relative_pose(poses[t], poses[r])
+        T = rooms.relative_pose(poses[t], poses[r])
         assert 0.03 < np.linalg.norm(T[:3, 3]) < 0.12  # NYU-like baseline between frames
         warped, visible, _ = _warp_numpy(K, depth_t, img_r, depth_r, T)
         assert visible.mean() > 0.75  # most pixels stay visible
@@ -141,13 +142,13 @@ def test_gt_warp_matches_geometry_module(dataset):
     t, r = 6, 7
     img_t, depth_t = _rgb(folder / f"{t:06d}.png"), _depth(folder / "depth" / f"{t:06d}.png")
     img_r, depth_r = _rgb(folder / f"{r:06d}.png"), _depth(folder / "depth" / f"{r:06d}.png")
-    vec = S.pose_vector(S.relative_pose(poses[t], poses[r]))
+    vec = rooms.pose_vector(rooms.relative_pose(poses[t], poses[r]))
     warped, proj_depth, comp_depth, valid = geometry.inverse_warp(
         jnp.asarray(img_r[None], jnp.float32), jnp.asarray(depth_t[None, :, :, None], jnp.float32),
         jnp.asarray(depth_r[None, :, :, None], jnp.float32), jnp.asarray(vec[None], jnp.float32),
         jnp.asarray(K[None], jnp.float32), sampling="exact")
     warped, proj_depth, comp_depth = np.asarray(warped[0]), np.asarray(proj_depth[0, ..., 0]), np.asarray(comp_depth[0, ..., 0])
-    ref_warp, visible, ref_z = _warp_numpy(K, depth_t, img_r, depth_r, S.relative_pose(poses[t], poses[r]))
+    ref_warp, visible, ref_z = _warp_numpy(K, depth_t, img_r, depth_r, rooms.relative_pose(poses[t], poses[r]))
     np.testing.assert_allclose(comp_depth, ref_z, rtol=1e-4)
     both = visible & (np.asarray(valid[0, ..., 0]) > 0)
     assert both.mean() > 0.75
@@ -197,10 +198,10 @@ def test_labels(dataset):
 
 def test_render_is_view_consistent_for_static_camera():
     """Rendering the same pose twice is bit-identical; the frame is textured and in front of the camera."""
-    scene = S.make_scene((0, 0, 5), 4)
-    K = S.nyu_like_intrinsics(24, 30)
-    a = S.render_frame(scene, scene.c2w[1], K, 24, 30)
-    b = S.render_frame(scene, scene.c2w[1], K, 24, 30)
+    scene = rooms.make_scene((0, 0, 5), 4)
+    K = rooms.nyu_like_intrinsics(24, 30)
+    a = render.render_frame(scene, scene.c2w[1], K, 24, 30)
+    b = render.render_frame(scene, scene.c2w[1], K, 24, 30)
     for k in a:
         assert np.array_equal(a[k], b[k])
     assert a["depth"].min() > 0.1 and a["rgb"].std() > 3
