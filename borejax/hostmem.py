@@ -1,20 +1,20 @@
 """Keep XLA:CPU's per-step temporaries in memory: jemalloc when the system has it, else glibc's
 transparent huge pages (`glibc.malloc.hugetlb=1`).
 
-XLA:CPU allocates an executable's temporaries (6.6 GB for the stage-2 train step at 256x320) with
-malloc on every call and frees them after it. glibc serves blocks that large with a fresh mmap and
-unmaps them on free, so every step faults all of that memory in again: 1.7 million 4 KB faults per
-256x320 step. On a virtual machine whose balloon reports free pages to the host (this project's
-machines do), memory that stays free for about 2 s is handed back to the host, and touching it
-again runs at under 1 GB/s instead of about 5 (BENCHMARKS.md, "Train step: malloc").
+XLA:CPU allocates an executable's temporaries (several GB for the stage-2 train step at 256x320)
+with malloc on every call and frees them after it. glibc serves blocks that large with a fresh mmap
+and unmaps them on free, so every step faults all of that memory in again, 4 KB at a time. On a
+virtual machine whose balloon reports free pages to the host (this project's machines do), memory
+that stays free for a few seconds is handed back to the host, and touching it again is several
+times slower (`python tools/bench.py hostmem` measures it; BENCHMARKS.md).
 
 - **jemalloc** (`libjemalloc.so.2`, e.g. Debian's `libjemalloc2`), preloaded with
   `MALLOC_CONF=dirty_decay_ms:-1,muzzy_decay_ms:-1`, keeps freed memory for reuse: after the
   first step almost no page is faulted again. Peak RSS stays at its high-water mark. Adding
-  `thp:always` made the 256x320 step another 10% faster but compiles 30% slower, so it is left to
-  the user's own MALLOC_CONF.
-- **glibc's huge pages** otherwise: the same memory is faulted in as 2 MB pages, about 6,000
-  faults per step instead of 1.7 million.
+  `thp:always` makes the step faster but compiles slower, so it is left to the user's own
+  MALLOC_CONF.
+- **glibc's huge pages** otherwise: the same memory is faulted in as 2 MB pages, 512 times fewer
+  faults.
 
 The dynamic loader and glibc read these settings at process start only, so `python -m
 borejax.train` restarts itself (execve: same process id and arguments) with them before anything

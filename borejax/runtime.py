@@ -31,7 +31,7 @@ from typing import Callable, Mapping, MutableMapping
 XLA_DEFAULTS_VAR = "BOREJAX_XLA_DEFAULTS"
 CACHE_VAR = "BOREJAX_JAX_CACHE"
 # - jaxlib 0.10 routes convolutions through its YNNPACK fusions by default; XLA's own kernels run a
-#   3x3 conv's forward+backward about 2x faster on this project's CPUs;
+#   3x3 conv's forward+backward faster on this project's CPUs (BENCHMARKS.md);
 # - the concurrency-optimised scheduler orders the train step's many small ops so that both
 #   threads find independent work.
 XLA_CPU_DEFAULTS = ("--xla_cpu_experimental_ynn_fusion_type=", "--xla_cpu_enable_concurrency_optimized_scheduler=true")

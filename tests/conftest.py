@@ -15,8 +15,8 @@ runtime.program_defaults(say=lambda line: None)
 # tools/benchlib (the bench sections and the PyTorch reference, benchlib.torchref) for the tests.
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / "tools"))
 
-# The `python -m borejax.train` runs in these tests are tiny and compile-bound: under jemalloc the
-# suite took 847-882 s against 780 s without (BENCHMARKS.md), so they keep glibc malloc. The
+# The `python -m borejax.train` runs in these tests are tiny and compile-bound, and compile slower
+# under jemalloc (BENCHMARKS.md), so they keep glibc malloc. The
 # jemalloc restart has its own test (test_package.py), which drops this setting.
 os.environ.setdefault("BOREJAX_JEMALLOC", "0")
 

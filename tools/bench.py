@@ -4,6 +4,7 @@
   python tools/bench.py model                    # DepthNet latency at 256x320 and 256x832
   python tools/bench.py model --quick            # a few iterations: checks that it runs
   python tools/bench.py model --json bench.json  # also write the numbers as JSON
+  python tools/bench.py page                     # BENCHMARKS.md's headline table from benchmarks/*.json
 
 Every section is a module in tools/benchlib/ with DESCRIPTION, add_arguments(parser) and
 run(args) -> {"rows": [...], "columns": [(key, header), ...], "notes": [...], ...}; add it to
@@ -13,9 +14,11 @@ SECTIONS below. Numbers belong in BENCHMARKS.md only with the command that produ
 from __future__ import annotations
 
 import argparse
+import datetime
 import importlib
 import json
 import pathlib
+import subprocess
 import sys
 
 HERE = pathlib.Path(__file__).resolve().parent
@@ -37,6 +40,10 @@ SECTIONS = {
     "profile": "benchlib.profile",
     "pose": "benchlib.pose",
     "torch": "benchlib.torch_step",
+    "infer": "benchlib.infer",
+    "run": "benchlib.run",
+    "suite": "benchlib.suite",
+    "page": "benchlib.page",
 }
 
 
@@ -48,6 +55,18 @@ def _as_result(result) -> dict:
     for row in result:
         keys += [k for k in row if k not in keys]
     return {"rows": list(result), "columns": [(k, k) for k in keys]}
+
+
+def _commit() -> str | None:
+    """The checkout's commit, "+changes" when the work tree differs from it (None outside git)."""
+    try:
+        head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=HERE, capture_output=True, text=True,
+                              check=True).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=HERE,
+                               capture_output=True, text=True, check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return None
+    return head + ("+changes" if dirty else "")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -74,7 +93,10 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     module = importlib.import_module(SECTIONS[args.section])
     result = _as_result(module.run(args))
-    result = {"section": args.section, "quick": args.quick, "machine": common.machine(), **result}
+    argv = sys.argv[1:] if argv is None else argv
+    result = {"section": args.section, "quick": args.quick, "machine": common.machine(),
+              "date": datetime.date.today().isoformat(), "commit": _commit(),
+              "command": "python tools/bench.py " + " ".join(argv), **result}
     print(f"## {args.section}\n")
     print(common.markdown_table(result["rows"], result["columns"]))
     for note in result.get("notes", []):

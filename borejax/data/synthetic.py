@@ -101,10 +101,9 @@ class SyntheticConfig:
         return json.dumps({"format_version": FORMAT_VERSION, **dataclasses.asdict(self)}, sort_keys=True, indent=1) + "\n"
 
 
-# The built-in training set (`ensure_default_dataset`, the trainer's default; about 45 s on 2
-# cores): 100 training and 8 validation rooms of 10 frames, 4 held-out rooms of 20 frames. Many
-# short rooms rather than a few long ones: a network trained on 10 rooms learns those rooms, not
-# depth (BENCHMARKS.md, fifteenth session).
+# The built-in training set (`ensure_default_dataset`, the trainer's default): 100 training and 8
+# validation rooms of 10 frames, 4 held-out rooms of 20 frames. Many short rooms rather than a few
+# long ones: a network trained on 10 rooms learns those rooms, not depth (BENCHMARKS.md).
 BUILTIN = SyntheticConfig(scenes=100, val_scenes=8, test_scenes=4, frames=10)
 
 

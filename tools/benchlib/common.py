@@ -60,8 +60,8 @@ def matmul_peak_gflops(n: int = 2048, *, iters: int = 10) -> float:
 
 def cpu_model() -> str:
     """The CPU's model name and the vector ISA that sets its float32 and bfloat16 peak, from
-    /proc/cpuinfo: this machine kind has been both an AVX-512/AMX Xeon and an AVX2-only EPYC,
-    about 2x apart in matmul speed, so a step time means little without it."""
+    /proc/cpuinfo: this machine kind has been an AVX-512/AMX Xeon, an AVX-512 EPYC and an AVX2-only
+    EPYC, far apart in matmul speed, so a step time means little without it."""
     try:
         with open("/proc/cpuinfo") as f:
             info = f.read()

@@ -9,7 +9,7 @@ threads. An op that XLA:CPU splits into thread-pool tasks (dots, convolutions, l
 gets an event only for the part its calling thread runs, and an `end: NAME` event when its last
 task is done; the rest of its work shows up as anonymous task regions (ThreadpoolListener
 Start/StopRegion) on both threads. Summing the op events alone therefore misses most of the
-step (about two thirds at 256x320). Here every op keeps its own events' time, and the rest of
+step. Here every op keeps its own events' time, and the rest of
 each task region is charged to the split ops in flight at the region's midpoint (evenly, when
 several are: ops that overlap, such as the teacher's forward beside the DepthNet's, share
 their tasks' time). The shares are of the worker threads' total time, which on this 2-core

@@ -32,6 +32,7 @@ COLUMNS = [
     ("images_per_s", "target images/s"),
     ("iters", "steps timed"),
     ("first_s", "first step s"),
+    ("compile_s", "compile s"),
     ("peak_rss_mb", "peak RSS MB"),
     ("threads", "threads"),
     ("speedup", "PyTorch s / borejax s"),
@@ -115,7 +116,7 @@ def run(args) -> dict:
                                    "--iters", str(iters)], jemalloc_env, f"borejax {size}")
                 if row is not None:
                     row = {k: row[k] for k in ("size", "batch", "median_s", "min_s", "images_per_s", "iters",
-                                               "peak_rss_mb", "loss")}
+                                               "compile_s", "peak_rss_mb", "loss")}
                     pair["borejax"] = row | {"impl": "borejax (jit)", "first_s": None, "threads": None}
             for malloc in mallocs:
                 row = _subprocess([sys.executable, bench, "torch", "--one", size, "--batch", str(args.batch),
@@ -127,12 +128,10 @@ def run(args) -> dict:
             for row in pair.values():
                 rows.append({"round": rnd, **row})
     notes = ["Each row is a fresh process. borejax's row is the `train` section's measurement (its first, "
-             "compiling call is not timed; see `tools/bench.py train` for compile time); PyTorch's first step "
+             "compiling call is not timed: 'compile s' is its cold compile); PyTorch's first step "
              "is reported apart and not in the median.",
              "The PyTorch step (tools/benchlib/torchref/step.py) is checked against borejax's by "
              "tests/test_torchref_step.py: same loss, gradient norm and Adam update from the same weights.",
              "PyTorch runs under glibc's malloc unless --torch-malloc says otherwise; borejax's step under "
-             "jemalloc when the system has it, as `python -m borejax.train` runs (borejax/hostmem.py).",
-             "PyTorch reference quoted by issue 6 for this machine kind: about 10.5 s/step at 256x320 and "
-             "3.1 s/step at 128x160, batch 4."]
+             "jemalloc when the system has it, as `python -m borejax.train` runs (borejax/hostmem.py)."]
     return {"rows": rows, "columns": COLUMNS, "notes": notes}

@@ -165,7 +165,6 @@ def run(args) -> dict:
     notes = ["Each row is a fresh process: compile time is a cold compile (no persistent cache).",
              "GFLOP/step is XLA's cost analysis of the compiled step; matmul GFLOP/s is a jitted 2048^3 "
              "float32 matmul timed in the same process; FLOP floor = GFLOP / that rate.",
-             "PyTorch reference measured on this machine kind (issue 6): about 10.5 s/step at 256x320 and "
-             "3.1 s/step at 128x160, batch 4; target for borejax: <= 5.2 s and <= 1.5 s. The kind has been "
-             "an AVX-512 Xeon and an AVX2 EPYC about 2x apart (machine.cpu_model): compare step / floor."]
+             "`tools/bench.py torch` times the same step in PyTorch beside this one. Hosts of this machine "
+             "kind differ in ISA and speed (machine.cpu_model): compare step / floor across hosts."]
     return {"rows": rows, "columns": COLUMNS, "notes": notes}

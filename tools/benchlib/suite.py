@@ -1,0 +1,50 @@
+"""Section `suite`: how long the test suite takes here — the fast tier (`pytest -m "not slow"`) and
+everything (the README's test command, which CI runs), each in a fresh pytest process.
+
+  python tools/bench.py suite --json benchmarks/suite.json
+  python tools/bench.py suite --tiers fast
+"""
+
+from __future__ import annotations
+
+import argparse
+import pathlib
+import re
+import subprocess
+import sys
+import time
+
+DESCRIPTION = "test suite wall time: the fast tier and the whole suite (the README's command)"
+COLUMNS = [("tier", "tier"), ("command", "command"), ("seconds", "seconds"), ("result", "result")]
+ROOT = pathlib.Path(__file__).resolve().parents[2]
+TIERS = {
+    "fast": ["-m", "pytest", "-q", "-n", "2", "-m", "not slow", "tests"],
+    "all": ["-m", "pytest", "-q", "-n", "2", "tests"],
+}
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--tiers", default="fast,all", help="comma-separated of fast, all (default: both)")
+
+
+def run(args: argparse.Namespace) -> dict:
+    tiers = args.tiers.split(",")
+    unknown = [t for t in tiers if t not in TIERS]
+    if unknown:
+        raise SystemExit(f"bench suite: --tiers {args.tiers!r}: unknown tier(s) {unknown}; expected fast, all")
+    rows = []
+    for tier in tiers:
+        argv = TIERS[tier] + (["tests/test_package.py::test_pyproject_has_ranges_and_the_lock_has_pins"] if args.quick else [])
+        if args.quick:
+            argv = [a for a in argv if a != "tests"]
+        t0 = time.perf_counter()
+        res = subprocess.run([sys.executable, *argv], cwd=ROOT, capture_output=True, text=True)
+        seconds = time.perf_counter() - t0
+        summary = next((ln for ln in reversed(res.stdout.splitlines()) if re.search(r"\d+ (passed|failed)", ln)), "")
+        rows.append({"tier": tier, "command": "python " + " ".join(argv), "seconds": round(seconds, 1),
+                     "result": summary.strip("= ") or f"exit status {res.returncode}"})
+        if res.returncode != 0:
+            print(res.stdout[-3000:], file=sys.stderr)
+    return {"rows": rows, "columns": COLUMNS,
+            "notes": ["wall time of a fresh pytest process from this checkout, 2 workers, warm compilation cache "
+                      "if earlier runs left one"]}
