@@ -4,6 +4,7 @@
   python tools/bench.py model                    # DepthNet latency at 256x320 and 256x832
   python tools/bench.py model --quick            # a few iterations: checks that it runs
   python tools/bench.py model --json bench.json  # also write the numbers as JSON
+  python tools/bench.py onnx-compare OLD.onnx NEW.onnx --json cmp.json  # two graphs, interleaved
 
 Every section is a module in tools/benchlib/ with DESCRIPTION, add_arguments(parser) and
 run(args) -> {"rows": [...], "columns": [(key, header), ...], "notes": [...], ...}; add it to
@@ -31,6 +32,7 @@ SECTIONS = {
     "losses": "benchlib.losses",
     "data": "benchlib.data",
     "onnx": "benchlib.onnx",
+    "onnx-compare": "benchlib.onnx_compare",
     "train": "benchlib.train",
     "learn": "benchlib.learn",
     "hostmem": "benchlib.hostmem",

@@ -3,13 +3,10 @@
 The exported graph takes ``image``: float32 (N, 3, H, W), RGB in [0, 1] and returns ``depth``:
 float32 (N, 1, H, W), metres up to the model's scale. ImageNet normalisation and the NCHW ↔ NHWC
 transposes are inside the graph, so a deployment feeds raw frames. The route is jax2onnx at opset
-17 (the highest opset TensorRT 8.6 parses; jax2onnx defaults to 23), followed by the exact graph
-clean-up of ``borejax.export.graph`` (BatchNorm and constant folding, Transpose sinking, fused
-HardSwish / LayerNormalization / GELU, Resize and Pad for the decoder's upsampling and reflection
-padding, MatMul for Einsum). Two work-arounds for jax2onnx 0.17.1 apply during the trace only:
-a softmax over several axes is traced as one softmax over their flattened product (jax2onnx
-lowers single-axis softmax only), and jax2onnx's own Transpose passes are skipped (quadratic in
-the graph size and they leave stale shapes; ``sink_transposes`` replaces them).
+17 (the highest opset TensorRT 8.6 parses; jax2onnx defaults to 23), followed by the clean-up of
+``borejax.export.graph``: ONNX Runtime's basic offline level for the generic part (constant and
+BatchNorm folding, Transposes), then DepthNet's own fusions (LayerNormalization, HardSwish, GELU,
+MatMul for Einsum, Resize and Pad for the decoder's upsampling and reflection padding).
 
 Before a file is kept: ``onnx.checker`` (full check), a list of the op types against
 ``tensorrt_ops.txt`` (ops that TensorRT 8.6 and 10 parse) and an ONNX Runtime run compared with
@@ -167,31 +164,6 @@ def depth_graph_fn(model: Any, variables: Mapping[str, Any]) -> Callable:
     return depth_nchw
 
 
-# jax2onnx's own Transpose clean-up passes: quadratic in the graph size (about three quarters of
-# the export time of DepthNet) and they leave stale NHWC shapes on rewritten values.
-# ``borejax.export.graph.sink_transposes`` does the same job after the trace.
-_SKIPPED_JAX2ONNX_PASSES = ("remove_redundant_transpose_reduce", "remove_redundant_transpose_add_forests",
-                            "remove_redundant_transpose_pairs")
-
-
-@contextlib.contextmanager
-def _without_jax2onnx_transpose_passes():
-    try:
-        from jax2onnx.converter import ir_optimizations as iro
-    except ImportError:  # another jax2onnx layout: keep its passes
-        yield
-        return
-    saved = getattr(iro, "_OPTIMIZER_PASSES", None)
-    if saved is None:
-        yield
-        return
-    iro._OPTIMIZER_PASSES = tuple(p for p in saved if getattr(p, "name", "") not in _SKIPPED_JAX2ONNX_PASSES)
-    try:
-        yield
-    finally:
-        iro._OPTIMIZER_PASSES = saved
-
-
 @contextlib.contextmanager
 def _export_layers():
     """Trace depthwise convs as grouped convs (one ONNX Conv) rather than the CPU-fast shifted sum."""
@@ -219,46 +191,14 @@ def _quiet_ir_serializer():
         logger.setLevel(level)
 
 
-def _single_axis_softmax(fn: Callable) -> Callable:
-    """``fn`` with ``jax.nn.softmax`` over several contiguous axes computed as one softmax over
-    their flattened product (the same numbers), for the duration of the trace.
-
-    jax2onnx 0.17.1 lowers ``jax.nn.softmax`` only for a single axis (NotImplementedError
-    otherwise); it patches ``jax.nn.softmax`` while tracing, so the wrapper is installed inside the
-    traced function, on top of jax2onnx's patch. A model that already reshapes its tokens to one
-    axis is unaffected.
-    """
-    import jax
-
-    def traced(*args):
-        inner = jax.nn.softmax
-
-        def softmax(x, axis=-1, **kwargs):
-            if isinstance(axis, (tuple, list)) and len(axis) > 1:
-                axes = sorted(a % x.ndim for a in axis)
-                if axes == list(range(axes[0], axes[-1] + 1)):
-                    lo, hi = axes[0], axes[-1] + 1
-                    flat = x.reshape(x.shape[:lo] + (-1,) + x.shape[hi:])
-                    return inner(flat, axis=lo, **kwargs).reshape(x.shape)
-            return inner(x, axis=axis, **kwargs)
-
-        jax.nn.softmax = softmax
-        try:
-            return fn(*args)
-        finally:
-            jax.nn.softmax = inner
-
-    return traced
-
-
 def trace_onnx(fn: Callable, input_shape: tuple[int, int, int, int], *, dynamic_batch: bool = False,
                opset: int = OPSET, optimize: bool = True) -> onnx.ModelProto:
     """jax2onnx trace of ``fn`` (one NCHW float32 input) → ModelProto named image → depth."""
     from jax2onnx import to_onnx
 
     spec = (("N",) if dynamic_batch else (int(input_shape[0]),)) + tuple(int(d) for d in input_shape[1:])
-    with _export_layers(), _without_jax2onnx_transpose_passes(), _quiet_ir_serializer():
-        model = to_onnx(_single_axis_softmax(fn), [spec], opset=opset, model_name="borejax_depthnet",
+    with _export_layers(), _quiet_ir_serializer():
+        model = to_onnx(fn, [spec], opset=opset, model_name="borejax_depthnet",
                         input_names=[INPUT_NAME], output_names=[OUTPUT_NAME])
     if optimize:
         model = graph_opt.optimize(model)
