@@ -193,7 +193,11 @@ def _quiet_ir_serializer():
 
 def trace_onnx(fn: Callable, input_shape: tuple[int, int, int, int], *, dynamic_batch: bool = False,
                opset: int = OPSET, optimize: bool = True) -> onnx.ModelProto:
-    """jax2onnx trace of ``fn`` (one NCHW float32 input) → ModelProto named image → depth."""
+    """jax2onnx trace of ``fn`` (one NCHW float32 input) → ModelProto named image → depth.
+
+    jax2onnx's own optimizer passes run during the trace (it has no public option to skip them;
+    on DepthNet they are most of the trace time). It lowers ``jax.nn.softmax`` over one axis
+    only: a model softmaxes its tokens flattened onto one axis, as MPViT's FactorAtt does."""
     from jax2onnx import to_onnx
 
     spec = (("N",) if dynamic_batch else (int(input_shape[0]),)) + tuple(int(d) for d in input_shape[1:])
