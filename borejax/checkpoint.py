@@ -7,7 +7,9 @@ Layout of a checkpoint directory `DIR`:
 
 `save_variables` writes everything under a temporary name beside `DIR` and renames it into place,
 so a reader never sees half a checkpoint. `load_variables` also accepts a training workdir, whose
-best inference weights live in `WORKDIR/export/depthnet`.
+best inference weights live in `WORKDIR/export/depthnet`. `check_fits` is the one check that
+loaded variables fit a model (train's starting weights, teacher and resume, infer, evaluate,
+export).
 """
 
 from __future__ import annotations
@@ -93,3 +95,52 @@ def load_variables(directory: str | os.PathLike) -> tuple[dict, dict]:
         raise FileNotFoundError(f"{path}: missing the orbax variables directory {path / VARIABLES_DIR}")
     variables = _plain(ocp.PyTreeCheckpointer().restore((path / VARIABLES_DIR).absolute()))
     return variables, metadata
+
+
+class MismatchError(ValueError):
+    """Loaded variables that do not fit the model they are meant for."""
+
+
+def _shapes(tree: Any, prefix: str = "") -> dict[str, tuple[int, ...]]:
+    """"a/b/c" -> shape of every leaf of nested mappings (arrays, or anything with a shape)."""
+    if isinstance(tree, Mapping):
+        out: dict[str, tuple[int, ...]] = {}
+        for k, v in tree.items():
+            out.update(_shapes(v, f"{prefix}/{k}" if prefix else str(k)))
+        return out
+    return {prefix: tuple(np.shape(tree))}
+
+
+def check_fits(path: str | os.PathLike, loaded: Mapping[str, Any], fresh: Mapping[str, Any], what: str,
+               hint: str = "") -> None:
+    """The one check that a checkpoint fits a model: `loaded` must have the variable names and
+    shapes of `fresh` (e.g. `jax.eval_shape` of the model's init). Otherwise MismatchError naming
+    the folder, `what` it should hold, the first missing, unexpected and mis-shaped variables,
+    and `hint` (what to do, e.g. the converter command)."""
+    got, want = _shapes(loaded), _shapes(fresh)
+    missing = sorted(set(want) - set(got))
+    extra = sorted(set(got) - set(want))
+    wrong = sorted(k for k in set(want) & set(got) if want[k] != got[k])
+    if not (missing or extra or wrong):
+        return
+
+    def first(names: list[str]) -> str:
+        return names[0] + (f" (+{len(names) - 1} more)" if len(names) > 1 else "")
+
+    detail = [f"missing {first(missing)}"] if missing else []
+    if extra:
+        detail.append(f"unexpected {first(extra)}")
+    if wrong:
+        detail.append(f"{wrong[0]} has shape {got[wrong[0]]}, expected {want[wrong[0]]}")
+    raise MismatchError(f"{path}: variables do not fit {what}: " + "; ".join(detail) + (f"; {hint}" if hint else ""))
+
+
+def copy_into_place(source: str | os.PathLike, target: str | os.PathLike) -> None:
+    """Replace the folder `target` with a copy of `source`, renamed into place (a training run's
+    final best weights into WORKDIR/export)."""
+    source, target = pathlib.Path(source), pathlib.Path(target)
+    tmp = target.with_name(target.name + ".tmp")
+    shutil.rmtree(tmp, ignore_errors=True)
+    shutil.copytree(source, tmp)
+    shutil.rmtree(target, ignore_errors=True)
+    os.replace(tmp, target)

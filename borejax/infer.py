@@ -79,25 +79,16 @@ class UserError(Exception):
 # model
 
 
-def _tree_shapes(tree: Any, prefix: str = "") -> dict[str, tuple[int, ...]]:
-    if isinstance(tree, dict) or hasattr(tree, "items"):
-        out: dict[str, tuple[int, ...]] = {}
-        for k, v in tree.items():
-            out.update(_tree_shapes(v, f"{prefix}/{k}" if prefix else str(k)))
-        return out
-    return {prefix: tuple(np.shape(tree))}
-
-
 @functools.lru_cache(maxsize=8)
-def _expected_shapes(encoder: str) -> dict[str, tuple[int, ...]]:
-    """Variable names → shapes of DepthNet(encoder), traced once (no compilation)."""
+def _fresh_depthnet(encoder: str) -> dict:
+    """The variable shapes of DepthNet(encoder), traced once (no compilation)."""
     import jax
     import jax.numpy as jnp
 
     from borejax.models import DepthNet
 
-    shapes = jax.eval_shape(DepthNet(encoder=encoder).init, jax.random.PRNGKey(0), jnp.zeros((1, 64, 64, 3), jnp.float32))
-    return _tree_shapes(dict(shapes))
+    return dict(jax.eval_shape(DepthNet(encoder=encoder).init, jax.random.PRNGKey(0),
+                               jnp.zeros((1, 64, 64, 3), jnp.float32)))
 
 
 def load_depthnet(checkpoint: str | os.PathLike) -> tuple[Any, dict, dict]:
@@ -106,7 +97,7 @@ def load_depthnet(checkpoint: str | os.PathLike) -> tuple[Any, dict, dict]:
     Raises UserError naming the folder when it is missing, not a DepthNet checkpoint, or holds
     variables whose names / shapes do not fit ``DepthNet(metadata["encoder"])``.
     """
-    from borejax.checkpoint import load_variables
+    from borejax.checkpoint import MismatchError, check_fits, load_variables
     from borejax.models import DepthNet
 
     try:
@@ -120,24 +111,13 @@ def load_depthnet(checkpoint: str | os.PathLike) -> tuple[Any, dict, dict]:
     encoder = meta.get("encoder", "mpvit_tiny")
     try:
         model = DepthNet(encoder=encoder)
-        want = _expected_shapes(encoder)
-    except ValueError as exc:
+        fresh = _fresh_depthnet(encoder)
+    except ValueError as exc:  # an encoder name borejax does not know
         raise UserError(f"--checkpoint {checkpoint}: {exc}") from None
-    got = _tree_shapes(dict(variables))
-    missing = sorted(set(want) - set(got))
-    extra = sorted(set(got) - set(want))
-    wrong = sorted(k for k in set(want) & set(got) if want[k] != got[k])
-    if missing or extra or wrong:
-        detail = []
-        if missing:
-            detail.append(f"missing {missing[0]}" + (f" (+{len(missing) - 1} more)" if len(missing) > 1 else ""))
-        if extra:
-            detail.append(f"unexpected {extra[0]}" + (f" (+{len(extra) - 1} more)" if len(extra) > 1 else ""))
-        if wrong:
-            k = wrong[0]
-            detail.append(f"{k} has shape {got[k]}, expected {want[k]}")
-        raise UserError(f"--checkpoint {checkpoint}: variables do not fit DepthNet(encoder={encoder!r}): "
-                        + "; ".join(detail))
+    try:
+        check_fits(f"--checkpoint {checkpoint}", variables, fresh, f"DepthNet(encoder={encoder!r})")
+    except MismatchError as exc:
+        raise UserError(str(exc)) from None
     return model, variables, meta
 
 

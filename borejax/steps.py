@@ -1,4 +1,4 @@
-"""Pure training and evaluation steps: (state, batch, rng) -> (state, metrics).
+"""Pure training and evaluation steps: (state, batch, rng) -> (state, metrics), and the optimizer.
 
 Nothing here touches the disk or the host; `borejax.train` jits these once, with the state
 donated and the batch sharded over a ("data",) mesh of all devices.
@@ -47,6 +47,21 @@ class TrainState(struct.PyTreeNode):
             batch_stats=batch_stats,
             opt_state=opt_state,
         )
+
+
+def make_optimizer(lr: float, config) -> optax.GradientTransformation:
+    """Adam whose learning rate is a value in the optimizer state, not a constant of the compiled
+    step: runs that differ only in their learning rate share one persistent-cache entry."""
+    return optax.inject_hyperparams(optax.adam, static_args=("b1", "b2"))(
+        learning_rate=lr, b1=config.optim.b1, b2=config.optim.b2)
+
+
+def with_learning_rate(opt_state: PyTree, lr: float) -> PyTree:
+    """`opt_state` (from `make_optimizer`) with its learning rate set to `lr`: a resumed run uses
+    the learning rate it is given, not the one stored in its checkpoint."""
+    hyper = dict(opt_state.hyperparams)
+    hyper["learning_rate"] = jnp.asarray(lr, jnp.asarray(hyper["learning_rate"]).dtype)
+    return opt_state._replace(hyperparams=hyper)
 
 
 def _frames_first(batch: dict) -> tuple[jax.Array, jax.Array]:
@@ -150,17 +165,18 @@ def segmentation_loss(logits: jax.Array, labels: jax.Array) -> tuple[jax.Array, 
 
 
 def make_teacher_step(seg_net: SegNet) -> Callable:
-    """Semantic-teacher pretraining step on segmentation labels."""
+    """Semantic-teacher pretraining step on segmentation labels; the state's trees hold the
+    SegNet's variables under "seg"."""
 
     def step(state: TrainState, batch: dict, rng: jax.Array, teacher_vars: PyTree):
         del rng, teacher_vars
 
         def loss_fn(params):
-            logits, updates = seg_net.apply({"params": params, "batch_stats": state.batch_stats},
+            logits, updates = seg_net.apply({"params": params["seg"], "batch_stats": state.batch_stats["seg"]},
                                             normalize_image(batch["tgt_img"]), train=True,
                                             mutable=["batch_stats"])
             loss, acc = segmentation_loss(logits, batch["label"])
-            return loss, (acc, updates["batch_stats"])
+            return loss, (acc, {"seg": updates["batch_stats"]})
 
         (loss, (acc, new_stats)), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
         metrics = {"loss": loss, "grad_norm": optax.tree.norm(grads), "pixel_acc": acc}

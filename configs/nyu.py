@@ -1,16 +1,28 @@
-"""NYUv2 in SC-Depth's folder layout at 256x320, batch 8 (the paper's indoor setting).
+"""NYUv2 in SC-Depth's folder layout at 256x320, batch 8, the paper's schedule (indoor setting).
 
-    python -m borejax.train --config configs/nyu.py --workdir runs/nyu \
+    python -m borejax.train --config configs/nyu.py --workdir runs/nyu \\
         --config.data.root=/data/nyu_sc_depth
 
 `data.root` holds `training/<scene>/` with `cam.txt`, the pseudo-depth folder and `depth/`
-(png /5000) for validation scenes, `train.txt` / `val.txt`. Paper (100 epochs, lr 1e-4, GPU):
-AbsRel 0.101, delta1 0.883 on the NYUv2 test set. Needs a GPU for that schedule.
+(png /5000) for validation scenes, `train.txt` / `val.txt`. 100 epochs per stage at lr 1e-4 need
+a GPU. What it reaches: the paper's NYUv2 test-set figures (AbsRel, δ1), as listed in
+BENCHMARKS.md beside any run of ours.
 """
 
-from borejax.config import paper_config
+from borejax.configs import default
 
 
 def get_config():
-    return paper_config(height=256, width=320, batch_size=8, val_protocol="nyu",
-                        num_classes=41)  # NYUv2 40-class labels plus "unlabelled"
+    c = default.get_config()
+    c.batch_size = 8
+    c.log_every = 50
+    c.checkpoint_every = 1000
+    c.data.kind = "folder"
+    c.data.height, c.data.width = 256, 320
+    c.data.num_workers = 4
+    c.data.val_protocol = "nyu"
+    c.model.num_classes = 41  # NYUv2 40-class labels plus "unlabelled"
+    c.teacher.update(epochs=20, steps_per_epoch=0, lr=1e-4)
+    c.stage1.update(epochs=100, steps_per_epoch=0, lr=1e-4)
+    c.stage2.update(epochs=100, steps_per_epoch=0, lr=1e-4)
+    return c

@@ -1,14 +1,15 @@
-"""Only the teacher stage of the default synthetic run (same workdir as the full run).
+"""The default run's teacher stage alone (same workdir as the full run).
 
     python -m borejax.train --config configs/teacher.py --workdir runs/default
 
-Equivalent to the default config with --config.stage=teacher. 
+The same as --config.stage=teacher: it reaches the trained semantic teacher in WORKDIR/teacher/best,
+which stage 2 reads.
 """
 
-from borejax.config import base_config
+from borejax.configs import default
 
 
 def get_config():
-    c = base_config()
+    c = default.get_config()
     c.stage = "teacher"
     return c

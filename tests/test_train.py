@@ -383,7 +383,7 @@ def test_teacher_checkpoint_is_a_segnet_or_its_encoder(tmp_path):
     import jax.numpy as jnp
 
     from borejax import checkpoint, train
-    from borejax.config import base_config
+    from borejax.configs.default import get_config
     from borejax.models import MPViT, SegNet, encoder_config, init_variables
 
     x = jax.ShapeDtypeStruct((1, 64, 64, 3), jnp.float32)
@@ -391,16 +391,16 @@ def test_teacher_checkpoint_is_a_segnet_or_its_encoder(tmp_path):
     enc = init_variables(MPViT(encoder_config("mpvit_micro")), 4, x, train=False)
     seg_dir = checkpoint.save_variables(tmp_path / "seg", seg, {"model": "segnet", "encoder": "mpvit_micro"})
     enc_dir = checkpoint.save_variables(tmp_path / "enc", enc, {"model": "segnet_encoder", "encoder": "mpvit_micro"})
-    config = base_config()
+    config = get_config()
     config.model.teacher_encoder = "mpvit_micro"
     for folder, want in ((seg_dir, {k: {"encoder": v["encoder"]} for k, v in seg.items()}),
                          (enc_dir, {k: {"encoder": v} for k, v in enc.items()})):
         config.model.teacher_checkpoint = str(folder)
-        _assert_same_tree(train._teacher_vars(config, tmp_path), want)
+        _assert_same_tree(train.teacher_vars(config, tmp_path), want)
 
     config.model.teacher_encoder = "mpvit_tiny_mlp4"
     with pytest.raises(train.TrainingError, match="--config.model.teacher_encoder=mpvit_micro"):
-        train._teacher_vars(config, tmp_path)
+        train.teacher_vars(config, tmp_path)
     config.model.teacher_encoder = "mpvit_micro"
     bad = jax.tree_util.tree_map(lambda v: np.zeros((2,) + np.shape(v)), enc)
     bad_dir = checkpoint.save_variables(tmp_path / "bad", bad, {"model": "segnet_encoder"})
@@ -408,7 +408,7 @@ def test_teacher_checkpoint_is_a_segnet_or_its_encoder(tmp_path):
     for folder, message in ((bad_dir, "has shape"), (depth_dir, "expected a teacher")):
         config.model.teacher_checkpoint = str(folder)
         with pytest.raises(train.TrainingError, match=message) as info:
-            train._teacher_vars(config, tmp_path)
+            train.teacher_vars(config, tmp_path)
         assert str(folder) in str(info.value)
 
 

@@ -1,6 +1,6 @@
 """Surface normals from depth, Sobel boundaries, and BoRe-Depth's boundary alignment loss (eq. 7).
 
-``L_bnd = θ · f(normals(D), normals(PD)) + ϑ · f(∂D, ∂PD)``, θ = ϑ = 0.1, f = masked mean L1.
+``L_bnd = θ · f(normals(D), normals(PD)) + ϑ · f(∂D, ∂PD)``, θ = ϑ = 0.1 (``LossWeights``), f = masked mean L1.
 
 Pseudo depth PD comes from a large teacher network and is only known up to scale (per image),
 and it may contain 0 for invalid pixels. How the loss copes:
@@ -36,11 +36,9 @@ from borejax.losses._util import (
     min_pool3x3,
     safe_sqrt,
 )
+from borejax.losses.weights import LossWeights
 
 Array = jnp.ndarray
-
-BOUNDARY_THETA = 0.1  # θ: weight of the normal term
-BOUNDARY_VARTHETA = 0.1  # ϑ: weight of the Sobel boundary term
 
 
 def spatial_gradient(x: Array) -> tuple[Array, Array]:
@@ -145,8 +143,8 @@ def boundary_loss(
     depth: Array,
     pseudo_depth: Array,
     K: Array,
-    theta: float = BOUNDARY_THETA,
-    vartheta: float = BOUNDARY_VARTHETA,
+    theta: float = LossWeights.theta,
+    vartheta: float = LossWeights.vartheta,
 ) -> Array:
     """L_bnd = θ·mean|n(D) − n(PD)| + ϑ·mean|∂(D/med D) − ∂(PD/med PD)| (see the module docstring)."""
     normal_term, edge_term = boundary_terms(depth, pseudo_depth, K)

@@ -13,8 +13,7 @@ labels have none), which changes nothing for valid labels.
 
 from __future__ import annotations
 
-import dataclasses
-from typing import Any, Mapping, Sequence
+from typing import Sequence
 
 import jax
 import jax.numpy as jnp
@@ -24,76 +23,16 @@ from borejax.losses.photometric import photo_and_geometry_loss
 from borejax.losses.ranking import mask_ranking_loss, normal_ranking_loss
 from borejax.losses.semantic import semantic_loss
 from borejax.losses.smoothness import smooth_loss
+from borejax.losses.weights import LossWeights
 
 Array = jnp.ndarray
 
-AUX_KEYS = (
-    "photo",
-    "geometry",
-    "boundary",
-    "boundary_normal",
-    "boundary_edge",
-    "semantic",
-    "smooth",
-    "normal_l1",
-    "mask_rank",
-    "normal_rank",
-    "total",
-)
+# The weighted terms, in the order they are summed (a fixed order keeps the float sum, and so
+# the parity with the reference step, exact).
+WEIGHTED_TERMS = ("photo", "geometry", "boundary", "semantic", "smooth", "normal_l1", "mask_rank", "normal_rank")
+AUX_KEYS = (*WEIGHTED_TERMS[:3], "boundary_normal", "boundary_edge", *WEIGHTED_TERMS[3:], "total")
 
-
-@dataclasses.dataclass(frozen=True)
-class LossWeights:
-    """Every weight and switch of the training loss (hashable, so it can be a static jit argument).
-
-    Weights: ``photo`` α (L_view), ``geometry`` β (L_geo), ``boundary`` γ (L_bnd), ``theta`` θ and
-    ``vartheta`` ϑ (inside L_bnd: normal and Sobel-boundary parts), ``semantic`` ε (L_sem, used in
-    stage 2 only), and SC-DepthV3's optional ``smooth``, ``normal_l1``, ``mask_rank``,
-    ``normal_rank``. Paper values are the defaults (α = β = γ = 1, θ = ϑ = 0.1, ε = 0.01).
-
-    Switches of the photometric loss (SC-Depth's ``no_*`` flags, inverted): ``use_ssim``,
-    ``auto_mask``, ``dynamic_weight``, ``min_optimize``; ``min_valid_pixels``: masked means with
-    this many pixels or fewer are 0 (SC-Depth: 100); ``sampling``: warp convention
-    ("lineage" = SC-Depth's, "exact"); ``normal_rank_max_anchors``: anchors per sampling pass
-    of the normal ranking loss (None = one per edge pixel, as the original).
-    """
-
-    photo: float = 1.0
-    geometry: float = 1.0
-    boundary: float = 1.0
-    theta: float = 0.1
-    vartheta: float = 0.1
-    semantic: float = 0.01
-    smooth: float = 0.0
-    normal_l1: float = 0.0
-    mask_rank: float = 0.0
-    normal_rank: float = 0.0
-    use_ssim: bool = True
-    auto_mask: bool = True
-    dynamic_weight: bool = True
-    min_optimize: bool = True
-    min_valid_pixels: int = 100
-    sampling: str = "lineage"
-    normal_rank_max_anchors: int | None = None
-
-    def __post_init__(self):
-        if self.sampling not in ("lineage", "exact"):
-            raise ValueError(f"LossWeights.sampling must be 'lineage' or 'exact', got {self.sampling!r}")
-
-    def photometric_options(self) -> dict:
-        """The photometric switches as `photo_and_geometry_loss` keyword arguments (the training
-        loss and the photometric validation use the same ones)."""
-        return {"use_ssim": self.use_ssim, "auto_mask": self.auto_mask, "dynamic_weight": self.dynamic_weight,
-                "min_optimize": self.min_optimize, "min_pixels": self.min_valid_pixels, "sampling": self.sampling}
-
-    @classmethod
-    def from_mapping(cls, values: Mapping[str, Any]) -> "LossWeights":
-        """Build from a dict / ConfigDict; an unknown key is a ValueError that names it."""
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(values) - names)
-        if unknown:
-            raise ValueError(f"unknown loss weight(s) {unknown}; known: {sorted(names)}")
-        return cls(**dict(values))
+__all__ = ["AUX_KEYS", "LossWeights", "total_loss"]
 
 
 def total_loss(
@@ -129,9 +68,29 @@ def total_loss(
       0 for terms that are off), with ``aux["total"] = loss``.
     """
     w = weights
+    _check_inputs(w, pseudo_depth, feats, teacher_feats, rng)
+    terms = {}
+    terms["photo"], terms["geometry"], dynamic_mask = photo_and_geometry_loss(
+        tgt_img, ref_imgs, tgt_depth, ref_depths, poses, poses_inv, K, **w.photometric_options())
+    if w.boundary != 0:
+        terms["boundary_normal"], terms["boundary_edge"] = boundary_terms(tgt_depth, pseudo_depth, K)
+        terms["boundary"] = w.theta * terms["boundary_normal"] + w.vartheta * terms["boundary_edge"]
+    if feats is not None and w.semantic != 0:
+        terms["semantic"] = semantic_loss(feats, teacher_feats)
+    terms.update(_sc_depth_v3_terms(w, tgt_img, tgt_depth, pseudo_depth, dynamic_mask, K, rng))
+
+    loss = w.photo * terms["photo"]
+    for name in WEIGHTED_TERMS[1:]:
+        if name in terms:
+            loss = loss + getattr(w, name) * terms[name]
+    zero = jnp.zeros((), tgt_depth.dtype)
+    return loss, {**{k: zero for k in AUX_KEYS}, **terms, "total": loss}
+
+
+def _check_inputs(w: LossWeights, pseudo_depth, feats, teacher_feats, rng) -> None:
+    """The inputs the weights call for, checked before any computation."""
     if not isinstance(w, LossWeights):
         raise ValueError(f"weights must be a LossWeights, got {type(w).__name__}")
-    # Validate the inputs the weights call for before any computation.
     needs_pseudo = {"boundary": w.boundary, "normal_l1": w.normal_l1, "mask_rank": w.mask_rank,
                     "normal_rank": w.normal_rank}  # fmt: skip
     if pseudo_depth is None and any(v != 0 for v in needs_pseudo.values()):
@@ -142,46 +101,22 @@ def total_loss(
     if (feats is None) != (teacher_feats is None):
         raise ValueError("stage 2 needs both feats and teacher_feats; got only one of them")
 
-    zero = jnp.zeros((), tgt_depth.dtype)
-    aux = {k: zero for k in AUX_KEYS}
 
-    photo, geometry, dynamic_mask = photo_and_geometry_loss(
-        tgt_img, ref_imgs, tgt_depth, ref_depths, poses, poses_inv, K, **w.photometric_options())
-    aux["photo"], aux["geometry"] = photo, geometry
-    loss = w.photo * photo + w.geometry * geometry
-
-    if w.boundary != 0:
-        normal_term, edge_term = boundary_terms(tgt_depth, pseudo_depth, K)
-        aux["boundary_normal"], aux["boundary_edge"] = normal_term, edge_term
-        aux["boundary"] = w.theta * normal_term + w.vartheta * edge_term
-        loss = loss + w.boundary * aux["boundary"]
-
-    if feats is not None and w.semantic != 0:
-        aux["semantic"] = semantic_loss(feats, teacher_feats)
-        loss = loss + w.semantic * aux["semantic"]
-
+def _sc_depth_v3_terms(w: LossWeights, tgt_img, tgt_depth, pseudo_depth, dynamic_mask, K, rng) -> dict:
+    """SC-DepthV3's optional terms, each present only when its weight is non-zero (unweighted)."""
+    terms = {}
     if w.smooth != 0:
-        aux["smooth"] = smooth_loss(tgt_depth, tgt_img)
-        loss = loss + w.smooth * aux["smooth"]
-
+        terms["smooth"] = smooth_loss(tgt_depth, tgt_img)
     if w.normal_l1 != 0 or w.normal_rank != 0:
         pred_normal = depth_to_normals(tgt_depth, K)
         pseudo_normal = jax.lax.stop_gradient(depth_to_normals(pseudo_depth, K))
         if w.normal_l1 != 0:
-            aux["normal_l1"] = normal_l1_loss(pred_normal, pseudo_normal, boundary_valid_mask(pseudo_depth))
-            loss = loss + w.normal_l1 * aux["normal_l1"]
-
+            terms["normal_l1"] = normal_l1_loss(pred_normal, pseudo_normal, boundary_valid_mask(pseudo_depth))
     if w.mask_rank != 0 or w.normal_rank != 0:
         key_mask, key_normal = jax.random.split(rng)
         if w.mask_rank != 0:
-            aux["mask_rank"] = mask_ranking_loss(tgt_depth, pseudo_depth, dynamic_mask, key_mask)
-            loss = loss + w.mask_rank * aux["mask_rank"]
+            terms["mask_rank"] = mask_ranking_loss(tgt_depth, pseudo_depth, dynamic_mask, key_mask)
         if w.normal_rank != 0:
-            aux["normal_rank"] = normal_ranking_loss(
-                pseudo_depth, tgt_img, pred_normal, pseudo_normal, key_normal,
-                max_anchors=w.normal_rank_max_anchors,
-            )  # fmt: skip
-            loss = loss + w.normal_rank * aux["normal_rank"]
-
-    aux["total"] = loss
-    return loss, aux
+            terms["normal_rank"] = normal_ranking_loss(pseudo_depth, tgt_img, pred_normal, pseudo_normal, key_normal,
+                                                       max_anchors=w.normal_rank_max_anchors)
+    return terms
