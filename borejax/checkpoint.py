@@ -102,13 +102,15 @@ class MismatchError(ValueError):
 
 
 def _shapes(tree: Any, prefix: str = "") -> dict[str, tuple[int, ...]]:
-    """"a/b/c" -> shape of every leaf of nested mappings (arrays, or anything with a shape)."""
+    """"a/b/c" -> shape of every leaf of nested mappings (arrays, or anything with a shape); a
+    flat mapping with tuple keys (`convert.expected_shapes`) is read the same way."""
     if isinstance(tree, Mapping):
         out: dict[str, tuple[int, ...]] = {}
         for k, v in tree.items():
-            out.update(_shapes(v, f"{prefix}/{k}" if prefix else str(k)))
+            name = "/".join(k) if isinstance(k, tuple) else str(k)
+            out.update(_shapes(v, f"{prefix}/{name}" if prefix else name))
         return out
-    return {prefix: tuple(np.shape(tree))}
+    return {prefix: tuple(tree) if isinstance(tree, tuple) else tuple(np.shape(tree))}
 
 
 def check_fits(path: str | os.PathLike, loaded: Mapping[str, Any], fresh: Mapping[str, Any], what: str,

@@ -39,7 +39,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import functools
 import math
 import os
 import pathlib
@@ -79,18 +78,6 @@ class UserError(Exception):
 # model
 
 
-@functools.lru_cache(maxsize=8)
-def _fresh_depthnet(encoder: str) -> dict:
-    """The variable shapes of DepthNet(encoder), traced once (no compilation)."""
-    import jax
-    import jax.numpy as jnp
-
-    from borejax.models import DepthNet
-
-    return dict(jax.eval_shape(DepthNet(encoder=encoder).init, jax.random.PRNGKey(0),
-                               jnp.zeros((1, 64, 64, 3), jnp.float32)))
-
-
 def load_depthnet(checkpoint: str | os.PathLike) -> tuple[Any, dict, dict]:
     """(DepthNet module, variables, metadata) from a checkpoint folder or a training workdir.
 
@@ -98,6 +85,7 @@ def load_depthnet(checkpoint: str | os.PathLike) -> tuple[Any, dict, dict]:
     variables whose names / shapes do not fit ``DepthNet(metadata["encoder"])``.
     """
     from borejax.checkpoint import MismatchError, check_fits, load_variables
+    from borejax.convert import expected_shapes
     from borejax.models import DepthNet
 
     try:
@@ -111,7 +99,7 @@ def load_depthnet(checkpoint: str | os.PathLike) -> tuple[Any, dict, dict]:
     encoder = meta.get("encoder", "mpvit_tiny")
     try:
         model = DepthNet(encoder=encoder)
-        fresh = _fresh_depthnet(encoder)
+        fresh = expected_shapes("depthnet", encoder=encoder)  # the converter's table of a fresh DepthNet
     except ValueError as exc:  # an encoder name borejax does not know
         raise UserError(f"--checkpoint {checkpoint}: {exc}") from None
     try:

@@ -76,8 +76,7 @@ class Stage:
     lr: float = 1e-4
 
     @property
-    def depth(self) -> bool:
-        """Trains depth and pose: validated each epoch, best by validation."""
+    def depth(self) -> bool:  # trains depth and pose: validated each epoch, best by validation
         return "depth" in self.nets
 
 
@@ -104,19 +103,18 @@ def make_nets(config, names=("depth", "pose")) -> dict:
     return {name: build[name]() for name in names}
 
 
-# Converted encoder-only checkpoints (tools/convert_checkpoint.py --model NAME) that can start a
-# network's "encoder" sub-tree: an MPViT (ImageNet or MMSegmentation) for DepthNet, torchvision's
-# ResNet18 for PoseNet.
+# Converted encoder-only checkpoints (tools/convert_checkpoint.py --model NAME) that start DepthNet's
+# encoder: an MPViT (ImageNet or MMSegmentation); PoseNet's is torchvision's ResNet18 ("posenet_encoder").
 DEPTH_ENCODER_MODELS = (*sorted(ENCODER_CONFIGS), "segnet_encoder")
 
 
 def _fits(path, loaded: PyTree, fresh: PyTree, what: str, hint: str = "") -> PyTree:
-    """`loaded` as jax arrays, once `bj_checkpoint.check_fits` passes."""
+    """`loaded` itself once `bj_checkpoint.check_fits` passes, else a TrainingError."""
     try:
         bj_checkpoint.check_fits(path, loaded, fresh, what, hint)
     except bj_checkpoint.MismatchError as exc:
         raise TrainingError(str(exc)) from None
-    return jax.tree_util.tree_map(jnp.asarray, loaded)
+    return loaded
 
 
 def _encoder_of(variables: PyTree) -> PyTree:
@@ -137,11 +135,12 @@ def _load_init(path: str, fresh: PyTree, what: str, encoder_models: tuple[str, .
                                 f"that teacher with --config.model.teacher_encoder={encoder})")
         loaded, meta = _encoder_of(loaded), {**meta, "model": encoder}
     if meta.get("model") not in encoder_models:
-        return _fits(path, loaded, fresh, f"a {what} of this config (metadata {meta})",
-                     f"convert with tools/convert_checkpoint.py --model {what}")
+        _fits(path, loaded, fresh, f"a {what} of this config (metadata {meta})",
+              f"convert with tools/convert_checkpoint.py --model {what}")
+        return jax.tree_util.tree_map(jnp.asarray, loaded)
     encoder_vars = _fits(path, loaded, _encoder_of(fresh), f"a {what} encoder (metadata {meta})",
                          f"convert with tools/convert_checkpoint.py --model {meta['model']}")
-    return {k: {**v, "encoder": encoder_vars[k]} for k, v in fresh.items()}
+    return {k: {**v, "encoder": jax.tree_util.tree_map(jnp.asarray, encoder_vars[k])} for k, v in fresh.items()}
 
 
 def init_depth_pose(config, seed: int, height: int, width: int):
@@ -184,7 +183,7 @@ def teacher_vars(config, workdir: pathlib.Path) -> PyTree:
     encoder = _encoder_of(loaded) if meta.get("model") == "segnet" else loaded
     encoder = _fits(path, encoder, fresh, f"a {name} teacher encoder (metadata {meta})",
                     "convert with tools/convert_checkpoint.py --model segnet_encoder")
-    return {k: {"encoder": v} for k, v in encoder.items()}
+    return {k: {"encoder": jax.tree_util.tree_map(jnp.asarray, v)} for k, v in encoder.items()}
 
 
 def _best_path(workdir: pathlib.Path, stage: Stage, net: str) -> pathlib.Path:
@@ -230,10 +229,12 @@ def initial_variables(stage: Stage, stages: dict, config, workdir: pathlib.Path)
         raise TrainingError(f"{stage.name} starts from the best {source.name} weights, but "
                             f"{workdir / source.name / 'best'} does not exist: run --config.stage={source.name} "
                             f"first (same workdir) or set model.init_depth/init_pose")
-    best = {net: bj_checkpoint.load_variables(_best_path(workdir, source, net))[0] for net in stage.nets}
-    best = {net: _fits(_best_path(workdir, source, net), v, {"params": params[net], "batch_stats": stats[net]},
-                       f"this config's {net} net") for net, v in best.items()}
-    return ({net: v["params"] for net, v in best.items()}, {net: v.get("batch_stats", {}) for net, v in best.items()})
+    for net in stage.nets:
+        path = _best_path(workdir, source, net)
+        best = _fits(path, bj_checkpoint.load_variables(path)[0], {"params": params[net], "batch_stats": stats[net]},
+                     f"this config's {net} net")
+        params[net], stats[net] = best["params"], best.get("batch_stats", {})
+    return params, stats
 
 
 # --------------------------------------------------------------------------------------------
@@ -268,9 +269,8 @@ def run_stage(stage: Stage, stages: dict, config, workdir: pathlib.Path, root: p
     nets = make_nets(config, stage.nets)
     params, stats = initial_variables(stage, stages, config, workdir)
     state = steps.TrainState.create(params, stats, make_optimizer(stage.lr, config))
-    teacher = None
+    teacher = (given_teacher or teacher_vars(config, workdir)) if stage.teacher else None
     if stage.teacher:
-        teacher = given_teacher if given_teacher is not None else teacher_vars(config, workdir)
         step_fn = steps.make_depth_step(nets["depth"], nets["pose"], stage.weights, make_nets(config, ("seg",))["seg"])
     elif stage.depth:
         step_fn = steps.make_depth_step(nets["depth"], nets["pose"], stage.weights)
@@ -282,21 +282,16 @@ def run_stage(stage: Stage, stages: dict, config, workdir: pathlib.Path, root: p
     validator = make_validator(config, root, nets, stage.weights) if stage.depth else None
 
     # ---- restore
-    # Synchronous saves: the loop waits for each one anyway, so a checkpoint is complete on disk
-    # before the next step runs (asynchronous ones logged orbax's "waiting for previous save"
-    # warning into the progress bar).
     ckpt_dir = (stage_dir / "checkpoints").resolve()
-    mngr = ocp.CheckpointManager(ckpt_dir, options=ocp.CheckpointManagerOptions(
-        max_to_keep=1, create=True, enable_async_checkpointing=False))
+    mngr = checkpoint_manager(ckpt_dir)
     meta = {"epoch": 0, "best_metric": None, "best_epoch": None, "metric": metric}
     start = mngr.latest_step() or 0
     if start:
         state, meta = _restore(mngr, start, state, stage, ckpt_dir)
         if meta.get("metric", "abs_rel") != metric:  # its best so far is another quantity
-            modes = {v: k for k, v in VAL_METRICS.items()}
-            raise TrainingError(f"[{stage.name}] {ckpt_dir} was validated with data.val_mode="
-                                f"{modes.get(meta.get('metric', 'abs_rel'))!r}: resume with that "
-                                f"--config.data.val_mode, or start a new workdir")
+            mode = {v: k for k, v in VAL_METRICS.items()}.get(meta.get("metric", "abs_rel"))
+            raise TrainingError(f"[{stage.name}] {ckpt_dir} was validated with data.val_mode={mode!r}: resume "
+                                f"with that --config.data.val_mode, or start a new workdir")
         print(f"[{stage.name}] resumed from step {start} of {total_steps} ({stage_dir / 'checkpoints'})", flush=True)
     state = sharded.put_replicated(state)
     teacher = sharded.put_replicated(teacher) if teacher is not None else None
@@ -362,6 +357,15 @@ def run_stage(stage: Stage, stages: dict, config, workdir: pathlib.Path, root: p
     if pid == 0:
         write_json(stage_dir / "done.json", summary)
     return summary
+
+
+def checkpoint_manager(directory: pathlib.Path) -> ocp.CheckpointManager:
+    """A stage's latest checkpoint: "state" (the TrainState) and "meta" (JSON); handlers named, so a
+    new process reads the saved tree's shapes before restoring. Synchronous saves: the loop waits
+    anyway, and async ones logged orbax's "waiting for previous save" into the progress bar."""
+    return ocp.CheckpointManager(
+        directory, options=ocp.CheckpointManagerOptions(max_to_keep=1, create=True, enable_async_checkpointing=False),
+        item_handlers={"state": ocp.StandardCheckpointHandler(), "meta": ocp.JsonCheckpointHandler()})
 
 
 def _restore(mngr, step: int, state, stage: Stage, ckpt_dir: pathlib.Path):
