@@ -4,10 +4,10 @@
         --config.data.root=/data/kitti_sc_depth
 
 Validation depth is sparse lidar (png /256); metrics use the Garg crop capped at 80 m. Needs a
-GPU. What it reaches: the paper's Eigen-split figures (AbsRel, δ1), listed in BENCHMARKS.md. A
-KITTI user without segmentation labels passes a converted teacher with
---config.model.teacher_checkpoint=DIR (tools/convert_checkpoint.py --model segnet_encoder); the
-teacher stage is then skipped.
+GPU. What it should reach: the paper's KITTI (Eigen split) row of its self-supervised results
+table; no run of this config is recorded in BENCHMARKS.md yet. Without segmentation labels, pass
+a converted teacher with --config.model.teacher_checkpoint=DIR (tools/convert_checkpoint.py
+--model segnet_encoder); the teacher stage is then skipped.
 """
 
 from borejax.configs import nyu

@@ -5,8 +5,8 @@
 
 `data.root` holds `training/<scene>/` with `cam.txt`, the pseudo-depth folder and `depth/`
 (png /5000) for validation scenes, `train.txt` / `val.txt`. 100 epochs per stage at lr 1e-4 need
-a GPU. What it reaches: the paper's NYUv2 test-set figures (AbsRel, δ1), as listed in
-BENCHMARKS.md beside any run of ours.
+a GPU. What it should reach: the paper's NYUv2 row of its self-supervised results table; no run
+of this config is recorded in BENCHMARKS.md yet.
 """
 
 from borejax.configs import default
