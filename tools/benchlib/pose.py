@@ -110,7 +110,8 @@ def run(args: argparse.Namespace) -> dict:
     from borejax.checkpoint import load_variables
     from borejax.data import folders, transforms
     from borejax.data import io as dio
-    from borejax.data.synthetic import ensure_default_dataset, pose_vector, relative_pose
+    from borejax.data.rooms import pose_vector, relative_pose
+    from borejax.data.synthetic import ensure_default_dataset
     from borejax.infer import UserError, load_depthnet
     from borejax.models import PoseNet, normalize_image
 
