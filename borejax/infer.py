@@ -107,6 +107,7 @@ def load_depthnet(checkpoint: str | os.PathLike) -> tuple[Any, dict, dict]:
     variables whose names / shapes do not fit ``DepthNet(metadata["encoder"])``.
     """
     from borejax.checkpoint import load_variables
+    from borejax import ops
     from borejax.models import DepthNet
 
     try:
@@ -119,7 +120,7 @@ def load_depthnet(checkpoint: str | os.PathLike) -> tuple[Any, dict, dict]:
         raise UserError(f"--checkpoint {checkpoint}: holds a {meta.get('model')!r} model, expected 'depthnet'")
     encoder = meta.get("encoder", "mpvit_tiny")
     try:
-        model = DepthNet(encoder=encoder)
+        model = DepthNet(encoder=encoder, ops=ops.for_backend())
         want = _expected_shapes(encoder)
     except ValueError as exc:
         raise UserError(f"--checkpoint {checkpoint}: {exc}") from None

@@ -43,7 +43,7 @@ from jax.sharding import NamedSharding, PartitionSpec as P
 from tqdm import tqdm
 
 from borejax import checkpoint as bj_checkpoint
-from borejax import losses, runtime, steps
+from borejax import losses, ops, runtime, steps
 from borejax.models import MPViT, DepthNet, PoseNet, SegNet, encoder_config, init_variables
 from borejax.models.mpvit import ENCODER_CONFIGS
 
@@ -161,7 +161,8 @@ class ShardedStep:
 # variables
 
 def init_depth_pose(config, seed: int, height: int, width: int):
-    depth_net, pose_net = DepthNet(encoder=config.model.encoder), PoseNet()
+    op_set = ops.for_backend(getattr(config.model, "fast_cpu_ops", True))
+    depth_net, pose_net = DepthNet(encoder=config.model.encoder, ops=op_set), PoseNet(ops=op_set)
     x = jax.ShapeDtypeStruct((1, height, width, 3), jnp.float32)
     dv = init_variables(depth_net, seed, x, train=False)
     pv = init_variables(pose_net, seed + 1, x, x, train=False)
@@ -481,7 +482,8 @@ def run_stage(stage: str, config, workdir: pathlib.Path, root: pathlib.Path, mes
 
     teacher_vars = None
     if stage == "teacher":
-        seg_net = SegNet(num_classes=config.model.num_classes, encoder=config.model.teacher_encoder)
+        seg_net = SegNet(num_classes=config.model.num_classes, encoder=config.model.teacher_encoder,
+                         ops=ops.for_backend(getattr(config.model, "fast_cpu_ops", True)))
         v = init_variables(seg_net, config.seed, jax.ShapeDtypeStruct((1, height, width, 3), jnp.float32), train=False)
         state = steps.TrainState.create(v["params"], v.get("batch_stats", {}), tx)
         step_fn = steps.make_teacher_step(seg_net)
@@ -493,7 +495,8 @@ def run_stage(stage: str, config, workdir: pathlib.Path, root: pathlib.Path, mes
                 params, stats = init["depth_pose"]
             teacher_vars = init["teacher_vars"]
         state = steps.TrainState.create(params, stats, tx)
-        teacher = SegNet(num_classes=config.model.num_classes, encoder=config.model.teacher_encoder) \
+        teacher = SegNet(num_classes=config.model.num_classes, encoder=config.model.teacher_encoder,
+                         ops=ops.for_backend(getattr(config.model, "fast_cpu_ops", True))) \
             if stage == "stage2" else None
         step_fn = steps.make_depth_step(depth_net, pose_net, loss_weights(config, stage), teacher)
 

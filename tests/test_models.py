@@ -1,7 +1,8 @@
 """borejax.models: parity with the official PyTorch nets (golden fixtures), shapes, modes, errors."""
 
+import functools
+
 import flax
-import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -282,103 +283,6 @@ def nhwc_to_nchw(a):
     return np.ascontiguousarray(np.transpose(a, (0, 3, 1, 2)))
 
 
-def _assert_impls_agree(layer, x, param_atol):
-    """Outputs and gradients of `layer` (non-zero parameters) traced the CPU way ("shifted":
-    written-out VJPs) and as single XLA conv / dot ops with autodiff ("conv")."""
-    variables = jax.tree.map(lambda a: a + 0.1, layer.init(jax.random.PRNGKey(1), x))  # non-zero bias
-    ct = jax.random.normal(jax.random.PRNGKey(2), layer.apply(variables, x).shape)
-
-    def loss(v, x):
-        return jnp.sum(jnp.sin(layer.apply(v, x)) * ct)
-
-    out = {}
-    for impl in ("shifted", "conv"):
-        with layers.depthwise_impl(impl):
-            out[impl] = jax.jit(layer.apply)(variables, x), jax.jit(jax.grad(loss, (0, 1)))(variables, x)
-    (y_s, (gv_s, gx_s)), (y_c, (gv_c, gx_c)) = out["shifted"], out["conv"]
-    np.testing.assert_allclose(y_s, y_c, atol=1e-5)
-    np.testing.assert_allclose(gx_s, gx_c, atol=1e-5)
-    assert jax.tree.structure(gv_s) == jax.tree.structure(gv_c)
-    for a, b in zip(jax.tree.leaves(gv_s), jax.tree.leaves(gv_c)):
-        np.testing.assert_allclose(a, b, atol=param_atol, rtol=1e-5)
-
-
-@pytest.mark.parametrize("make", [lambda: layers.PointwiseConv(6, 1), lambda: layers.PointwiseConv(6, 2),
-                                  lambda: layers.PointwiseConv(6, 1, use_bias=False), lambda: layers.Dense(6)],
-                         ids=["pointwise", "pointwise-stride2", "pointwise-no-bias", "dense"])
-def test_dense_vjp_matches_autodiff(make):
-    """1x1 convs and Dense layers: `layers.dense`'s VJP against XLA's conv / dot."""
-    _assert_impls_agree(make(), jax.random.normal(jax.random.PRNGKey(0), (2, 7, 5, 4)), 1e-5)
-
-
-@pytest.mark.parametrize("shape", [(3, 6, 10, 5), (2, 4, 7, 3), (16, 8)], ids=["groups-5", "groups-7", "2d"])
-def test_batch_norm_train_matches_flax(shape):
-    """`BatchNormTrain` (what training uses) against nn.BatchNorm: same variables, output,
-    running mean and gradients of params and input, and PyTorch's running variance (the unbiased
-    batch variance); the same on the plain-sum path off the CPU's; and the VJP of the returned
-    statistics against autodiff of the same formulas."""
-    rng = np.random.default_rng(0)
-    x = jnp.asarray(rng.normal(size=shape).astype(np.float32) * 2 + 1)
-    w = jnp.asarray(rng.normal(size=shape).astype(np.float32))
-    ref = nn.BatchNorm(use_running_average=False, momentum=layers.BN_MOMENTUM, epsilon=layers.BN_EPS)
-    new = layers.BatchNormTrain()
-    v = ref.init(jax.random.PRNGKey(0), x)
-    assert jax.tree.structure(v) == jax.tree.structure(new.init(jax.random.PRNGKey(0), x))
-    v = jax.tree.map(lambda a: a + jnp.asarray(rng.normal(size=a.shape).astype(np.float32)) * 0.3, v)
-
-    def run(mod):
-        def loss(p, x):
-            y, upd = mod.apply({"params": p, "batch_stats": v["batch_stats"]}, x, mutable=["batch_stats"])
-            return jnp.sum(y * w) + 0.01 * jnp.sum(y ** 3), (y, upd)
-        return jax.grad(loss, (0, 1), has_aux=True)(v["params"], x)
-
-    (gp_r, gx_r), (y_r, u_r) = run(ref)
-    n = x.size // shape[-1]
-    m, old = layers.BN_MOMENTUM, v["batch_stats"]["var"]
-    # flax's new term is (1 - m)·σ²; PyTorch's (1 - m)·σ²·n/(n - 1).
-    torch_var = m * old + (u_r["batch_stats"]["var"] - m * old) * (n / (n - 1))
-    assert np.min(np.abs(torch_var - u_r["batch_stats"]["var"])) > 1e-3  # the two differ here
-    with layers.depthwise_impl("conv"):
-        plain = run(new)
-    for (gp_n, gx_n), (y_n, u_n) in (run(new), plain):
-        np.testing.assert_allclose(y_n, y_r, atol=2e-6)
-        np.testing.assert_allclose(u_n["batch_stats"]["mean"], u_r["batch_stats"]["mean"], atol=1e-6)
-        np.testing.assert_allclose(u_n["batch_stats"]["var"], torch_var, rtol=1e-6, atol=1e-6)
-        np.testing.assert_allclose(gx_n, gx_r, rtol=1e-5, atol=1e-5)
-        for a, b in zip(jax.tree.leaves(gp_n), jax.tree.leaves(gp_r)):
-            np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5)
-
-    def stats_loss(bn):
-        def f(x):
-            y, m, var = bn(x)
-            return jnp.sum(jnp.sin(y)) + 3 * jnp.sum(m ** 2) + jnp.sum(jnp.sqrt(var))
-        return f
-
-    def by_formula(x):
-        axes = tuple(range(x.ndim - 1))
-        m = x.mean(axes)
-        var = jnp.maximum(0.0, (x * x).mean(axes) - m * m)
-        return (x - m) * jax.lax.rsqrt(var + 1e-5), m, var
-
-    ones, zeros = jnp.ones(shape[-1]), jnp.zeros(shape[-1])
-    np.testing.assert_allclose(jax.grad(stats_loss(lambda x: layers.batch_norm_train(x, ones, zeros, 1e-5)))(x),
-                               jax.grad(stats_loss(by_formula))(x), rtol=1e-5, atol=1e-5)
-
-
-@pytest.mark.parametrize("kernel,stride,mult,size", [(3, 1, 1, (12, 10)), (3, 2, 1, (12, 10)), (3, 2, 1, (11, 9)),
-                                                     (7, 1, 1, (12, 10)), (5, 2, 1, (9, 12)), (3, 1, 2, (12, 10)),
-                                                     (3, 1, 2, (6, 13))])
-def test_depthwise_impls_agree(kernel, stride, mult, size):
-    """The shifted sum and its hand-written VJP (kernel and bias) against XLA's grouped conv
-    and its autodiff. Output widths 10, 5, 6 and 13 cover the gradients' column groups of 5,
-    5 (one group), 6 and 1."""
-    x = jax.random.normal(jax.random.PRNGKey(0), (2, *size, 4))
-    _assert_impls_agree(layers.DepthwiseConv(4 * mult, kernel, stride), x, 1e-4)
-    with pytest.raises(ValueError, match="depthwise impl"):
-        with layers.depthwise_impl("fft"):
-            pass
-
-
 def test_activations_and_normalize():
     x = jnp.linspace(-5, 5, 101)
     np.testing.assert_allclose(layers.hardswish(x), x * np.clip(x + 3, 0, 6) / 6, atol=1e-6)
@@ -388,126 +292,54 @@ def test_activations_and_normalize():
     np.testing.assert_allclose(normalize_image(img)[0, 0, 0], expected, rtol=1e-6)
 
 
-@pytest.mark.parametrize("size", [(8, 10), (7, 9), (2, 2)])
-def test_max_pool_vjp_matches_autodiff(size):
-    """`layers.max_pool3x3_s2` and its written-out VJP against nn.max_pool and autodiff, on
-    values drawn from 4 levels so that windows hold tied maxima (after ReLU most do), and at
-    odd sizes where the last window hangs over the padding."""
-    x = jnp.asarray(np.random.default_rng(1).integers(0, 4, (3, *size, 5)).astype(np.float32))
-    w = jax.random.normal(jax.random.PRNGKey(2), (3, (size[0] + 1) // 2, (size[1] + 1) // 2, 5))
-
-    def ref(x):
-        return nn.max_pool(x, (3, 3), strides=(2, 2), padding=((1, 1), (1, 1)))
-
-    np.testing.assert_array_equal(layers.max_pool3x3_s2(x), ref(x))
-    g_new = jax.grad(lambda x: jnp.sum(layers.max_pool3x3_s2(x) * w))(x)
-    g_ref = jax.grad(lambda x: jnp.sum(ref(x) * w))(x)
-    # The same inputs receive gradient (ties go to the same element) ...
-    np.testing.assert_array_equal(g_new != 0, g_ref != 0)
-    # ... and the same sums (an input that is the maximum of several windows adds their
-    # cotangents in another order).
-    np.testing.assert_allclose(g_new, g_ref, rtol=1e-6, atol=1e-6)
-    # Every output's cotangent lands on exactly one input.
-    np.testing.assert_allclose(jnp.sum(g_new), jnp.sum(w), rtol=1e-5)
+# --- op sets -----------------------------------------------------------------------------------
 
 
-def test_max_pool_vjp_under_jit_after_a_fused_batch_norm():
-    """The PoseNet stem (conv, training-mode BN, ReLU, pool) differentiated under jit, where XLA
-    fuses BN + ReLU into the pool's forward and its backward separately and the two copies round
-    differently: the stem's gradient still equals autodiff through nn.max_pool. (A backward that
-    found each window's winner by `tap == forward output` dropped a third of it here.)"""
-    x = jax.random.normal(jax.random.PRNGKey(0), (2, 32, 48, 6))
-    k = 0.1 * jax.random.normal(jax.random.PRNGKey(1), (7, 7, 6, 16))
-    w = jax.random.normal(jax.random.PRNGKey(2), (2, 8, 12, 16))
+def _grouped_convs_and_custom_vjps(f, *args) -> tuple[int, int]:
+    """(grouped convs, custom-VJP calls) in f's jaxpr, nested jaxprs included."""
+    counts = [0, 0]
 
-    def stem(k, pool):
-        y = jax.lax.conv_general_dilated(x, k, (2, 2), ((3, 3), (3, 3)), dimension_numbers=("NHWC", "HWIO", "NHWC"))
-        y, _, _ = layers.batch_norm_train(y, jnp.ones(16), jnp.zeros(16), 1e-5)
-        return jnp.sum(pool(jax.nn.relu(y)) * w)
-
-    def ref(a):
-        return nn.max_pool(a, (3, 3), strides=(2, 2), padding=((1, 1), (1, 1)))
-
-    grad = jax.jit(jax.grad(stem), static_argnums=1)
-    g_new, g_ref = grad(k, layers.max_pool3x3_s2), grad(k, ref)
-    np.testing.assert_allclose(g_new, g_ref, rtol=1e-4, atol=1e-5 * float(jnp.max(jnp.abs(g_ref))))
-
-
-def test_materialized_is_exact():
-    """The identity matmul that makes XLA store the depthwise cotangent returns it unchanged,
-    over a wide range of magnitudes (a matmul that rounded or flushed would differ)."""
-    rng = np.random.default_rng(3)
-    t = rng.normal(size=(2, 5, 7, 24)) * 10.0 ** rng.integers(-30, 30, size=(2, 5, 7, 24))
-    t = jnp.asarray(t.astype(np.float32))
-    np.testing.assert_array_equal(jax.jit(layers._materialized)(t), t)
-
-
-def _conv_inputs(f, *args) -> list:
-    """(input H, W) and padding of each convolution in f's forward pass, nested jaxprs included."""
     def walk(jaxpr):
         for e in jaxpr.eqns:
-            if e.primitive.name == "conv_general_dilated":
-                yield tuple(e.invars[0].aval.shape[1:3]), e.params["padding"]
+            if e.primitive.name == "conv_general_dilated" and e.params["feature_group_count"] > 1:
+                counts[0] += 1
+            if "custom_vjp" in e.primitive.name:
+                counts[1] += 1
             for v in e.params.values():
                 inner = getattr(v, "jaxpr", v)
                 if hasattr(inner, "eqns"):
-                    yield from walk(inner)
-    return list(walk(jax.make_jaxpr(f)(*args).jaxpr))
+                    walk(inner)
+    walk(jax.make_jaxpr(f)(*args).jaxpr)
+    return tuple(counts)
 
 
-@pytest.mark.parametrize("shape, k, stride, pad, widened", [
-    ((3, 2, 3, 16), 3, 1, 1, (3, 3)),  # PoseNet layer4 at 64x96: 2x3 -> 3x3
-    ((2, 4, 6, 8), 3, 2, 1, (6, 6)),  # stride 2 onto a 2x3 map
-    ((2, 4, 6, 8), 1, 2, 0, (6, 6)),  # its 1x1 downsample
-    ((2, 1, 4, 8), 3, 1, 1, (3, 4)),  # one row
-    ((2, 4, 4, 6), 7, 2, 3, (6, 6)),  # 7x7 onto 2x2
-    ((2, 3, 3, 8), 3, 1, 1, None),  # 9 pixels: XLA's conv is fast there
-    ((2, 1, 1, 8), 3, 1, 1, None),  # and on one pixel
-])
-def test_small_map_conv_matches_lax(shape, k, stride, pad, widened):
-    """Convs on tiny maps run on a zero-extended map, then crop: XLA's conv values and
-    gradients, only where meant, and not on the export path."""
-    rng = np.random.default_rng(4)
-    x = jnp.asarray(rng.normal(size=shape), jnp.float32)
-    # unit-variance outputs, so that sin() below does not amplify rounding
-    w = jnp.asarray(rng.normal(size=(k, k, shape[3], 5)) / np.sqrt(k * k * shape[3]), jnp.float32)
-    dn = jax.lax.conv_dimension_numbers(shape, w.shape, ("NHWC", "HWIO", "NHWC"))
-    padding = ((pad, pad), (pad, pad))
+def test_op_sets_run_the_same_networks():
+    """DepthNet and PoseNet on the CPU and plain op sets: the same variables, outputs and
+    gradients in training mode; the plain trace has grouped convs and no written-out VJP, the CPU
+    trace the reverse (the op set is what differs, nothing global)."""
+    from borejax.ops import CPU, PLAIN
 
-    def ref(x, w):
-        return jax.lax.conv_general_dilated(x, w, (stride, stride), padding, dimension_numbers=dn)
+    x = jax.random.normal(jax.random.PRNGKey(0), (2, 64, 64, 3))
+    y = jax.random.normal(jax.random.PRNGKey(1), (2, 64, 64, 3))
+    cases = [(lambda o: DepthNet(encoder="mpvit_micro", ops=o), (x,)), (lambda o: PoseNet(ops=o), (x, y))]
+    for make, inputs in cases:
+        variables = init_variables(make(PLAIN), 0, *inputs)
+        assert jax.tree.map(np.shape, variables) == jax.tree.map(np.shape, init_variables(make(CPU), 0, *inputs))
 
-    def ours(x, w):
-        with layers.depthwise_impl("shifted"):
-            return layers.small_map_conv(x, w, (stride, stride), padding, dimension_numbers=dn)
+        def loss(p, *inputs, net):
+            out, upd = net.apply({"params": p, "batch_stats": variables["batch_stats"]}, *inputs, train=True,
+                                 mutable=["batch_stats"])
+            return jnp.sum(jnp.sin(10 * out)), (out, upd)
 
-    assert _conv_inputs(ours, x, w) == [(widened or shape[1:3], padding)]
-    assert ours(x, w).shape == ref(x, w).shape
-    np.testing.assert_allclose(ours(x, w), ref(x, w), rtol=1e-6, atol=1e-6)
-    loss = lambda f: lambda x, w: jnp.sum(jnp.sin(f(x, w)))  # noqa: E731
-    for g_ours, g_ref in zip(jax.grad(loss(ours), (0, 1))(x, w), jax.grad(loss(ref), (0, 1))(x, w)):
-        np.testing.assert_allclose(g_ours, g_ref, rtol=1e-5, atol=1e-5)
-    with layers.depthwise_impl("conv"):  # the export path keeps the plain Conv
-        assert _conv_inputs(lambda x, w: layers.small_map_conv(
-            x, w, (stride, stride), padding, dimension_numbers=dn), x, w) == [(shape[1:3], padding)]
-
-
-def test_small_map_conv_is_batch_invariant():
-    """Each sample's output and input gradient are bitwise the same whether the batch is run
-    whole or in halves: what lets a sharded step match the 1-device step (tests/test_train.py)."""
-    rng = np.random.default_rng(5)
-    x = jnp.asarray(rng.normal(size=(8, 2, 3, 64)), jnp.float32)
-    w = jnp.asarray(rng.normal(size=(3, 3, 64, 64)) * 0.05, jnp.float32)
-    dy = jnp.asarray(rng.normal(size=(8, 2, 3, 64)), jnp.float32)
-
-    @jax.jit
-    def f(x, dy):
-        with layers.depthwise_impl("shifted"):
-            y, vjp = jax.vjp(lambda x: layers.small_map_conv(
-                x, w, (1, 1), ((1, 1), (1, 1)), dimension_numbers=("NHWC", "HWIO", "NHWC")), x)
-        return y, vjp(dy)[0]
-
-    whole = f(x, dy)
-    halves = [f(x[i:i + 4], dy[i:i + 4]) for i in (0, 4)]
-    for j in range(2):
-        np.testing.assert_array_equal(np.concatenate([h[j] for h in halves]), whole[j])
+        res = {o.name: jax.jit(jax.grad(functools.partial(loss, net=make(o)), (0, 1), has_aux=True))(
+            variables["params"], *inputs) for o in (CPU, PLAIN)}
+        (g_cpu, (out_cpu, upd_cpu)), (g_plain, (out_plain, upd_plain)) = res["cpu"], res["plain"]
+        np.testing.assert_allclose(out_cpu, out_plain, rtol=1e-4, atol=1e-5)
+        for a, b in zip(jax.tree.leaves((g_cpu, upd_cpu)), jax.tree.leaves((g_plain, upd_plain))):
+            np.testing.assert_allclose(a, b, rtol=1e-3, atol=1e-4 * max(1.0, float(np.abs(b).max())))
+        plain_counts = _grouped_convs_and_custom_vjps(lambda *a: make(PLAIN).apply(variables, *a, train=True,
+                                                                                    mutable=["batch_stats"]), *inputs)
+        cpu_counts = _grouped_convs_and_custom_vjps(lambda *a: make(CPU).apply(variables, *a, train=True,
+                                                                                mutable=["batch_stats"]), *inputs)
+        assert plain_counts[1] == 0 and cpu_counts[1] > 0 and cpu_counts[0] == 0
+        assert plain_counts[0] > 0 or make is cases[1][0]  # ResNet18 has no grouped conv

@@ -193,19 +193,6 @@ def _without_jax2onnx_transpose_passes():
 
 
 @contextlib.contextmanager
-def _export_layers():
-    """Trace depthwise convs as grouped convs (one ONNX Conv) rather than the CPU-fast shifted sum."""
-    from borejax.models import layers
-
-    impl = getattr(layers, "depthwise_impl", None)
-    if impl is None:
-        yield
-    else:
-        with impl("conv"):
-            yield
-
-
-@contextlib.contextmanager
 def _quiet_ir_serializer():
     """Silence onnx_ir's per-value "value type ... is not known" warnings while jax2onnx serialises:
     they concern shape constants whose type ONNX infers anyway (the graph is checked afterwards),
@@ -257,7 +244,7 @@ def trace_onnx(fn: Callable, input_shape: tuple[int, int, int, int], *, dynamic_
     from jax2onnx import to_onnx
 
     spec = (("N",) if dynamic_batch else (int(input_shape[0]),)) + tuple(int(d) for d in input_shape[1:])
-    with _export_layers(), _without_jax2onnx_transpose_passes(), _quiet_ir_serializer():
+    with _without_jax2onnx_transpose_passes(), _quiet_ir_serializer():
         model = to_onnx(_single_axis_softmax(fn), [spec], opset=opset, model_name="borejax_depthnet",
                         input_names=[INPUT_NAME], output_names=[OUTPUT_NAME])
     if optimize:
@@ -434,6 +421,7 @@ def export_depthnet(
     """
     from borejax.data.io import write_json
     from borejax.export import quantize
+    from borejax import ops
     from borejax.models import DepthNet
 
     say = log or (lambda _msg: None)
@@ -458,7 +446,7 @@ def export_depthnet(
                                                   check_frames=check_frames, crop=crop, depth_scale=gt_depth_scale)
         say(f"calibration data {frames.source}: {len(frames.calibration)} calibration frames, "
             f"{len(frames.check)} held-out check frames" + (" with GT depth" if frames.check_gt else ""))
-    model = DepthNet(encoder=encoder)
+    model = DepthNet(encoder=encoder, ops=ops.PLAIN)  # one ONNX node per conv / matmul
     fn = depth_graph_fn(model, variables)
     report: dict[str, Any] = {"output": str(output), "opset": OPSET, "height": height, "width": width,
                               "dynamic_batch": dynamic_batch, "encoder": encoder}

@@ -10,21 +10,25 @@ import jax
 from borejax.models import layers
 from borejax.models.efaf import EFAFDecoder, depth_from_logits
 from borejax.models.mpvit import MPViT, encoder_config
+from borejax.ops import PLAIN, Ops
 
 
 class DepthNet(nn.Module):
     """x (B, H, W, 3) ImageNet-normalised, H and W multiples of 32 → depth (B, H, W, 1).
 
     Variables: `params/encoder/...` (MPViT) and `params/decoder/...` (EFAF), `batch_stats/encoder/...`.
+    `ops` is the op set the layers run (`borejax.ops`: `PLAIN` for export and GPUs, `CPU` for
+    fast CPU training); the variables and values are the same either way.
     """
 
     encoder: str = "mpvit_tiny"
+    ops: Ops = PLAIN
 
     @nn.compact
     def _nets(self) -> tuple[MPViT, EFAFDecoder]:
         # One compact method owns both sub-networks, so that encode / decode / __call__ share them
         # and the field `encoder` (a config name) can coexist with the sub-module named "encoder".
-        return MPViT(encoder_config(self.encoder), name="encoder"), EFAFDecoder(name="decoder")
+        return MPViT(encoder_config(self.encoder), self.ops, name="encoder"), EFAFDecoder(ops=self.ops, name="decoder")
 
     def encode(self, x: jax.Array, train: bool = False) -> list[jax.Array]:
         """The 5 encoder features (strides 2, 4, 8, 16, 32), NHWC."""

@@ -16,6 +16,7 @@ import jax.numpy as jnp
 
 from borejax.models import layers
 from borejax.models.layers import ConvBN, batch_norm, conv, hardswish
+from borejax.ops import PLAIN, Ops
 
 
 @dataclasses.dataclass(frozen=True)
@@ -62,22 +63,25 @@ class DWConvBN(nn.Module):
 
     features: int
     stride: int = 1
+    ops: Ops = PLAIN
 
     @nn.compact
     def __call__(self, x: jax.Array, train: bool = False) -> jax.Array:
-        x = conv(self.features, 3, stride=self.stride, groups=x.shape[-1], use_bias=False, name="dwconv")(x)
-        x = conv(self.features, 1, use_bias=False, name="pwconv")(x)
-        x = batch_norm(train, name="bn")(x)
+        x = conv(self.features, 3, stride=self.stride, groups=x.shape[-1], use_bias=False, ops=self.ops,
+                 name="dwconv")(x)
+        x = conv(self.features, 1, use_bias=False, ops=self.ops, name="pwconv")(x)
+        x = batch_norm(train, name="bn", ops=self.ops)(x)
         return hardswish(x)
 
 
 class DWCPatchEmbed(nn.Module):
     features: int
     stride: int = 1
+    ops: Ops = PLAIN
 
     @nn.compact
     def __call__(self, x: jax.Array, train: bool = False) -> jax.Array:
-        return DWConvBN(self.features, self.stride, name="patch_conv")(x, train)
+        return DWConvBN(self.features, self.stride, self.ops, name="patch_conv")(x, train)
 
 
 class PatchEmbedStage(nn.Module):
@@ -85,12 +89,13 @@ class PatchEmbedStage(nn.Module):
 
     features: int
     num_path: int
+    ops: Ops = PLAIN
 
     @nn.compact
     def __call__(self, x: jax.Array, train: bool = False) -> list[jax.Array]:
         outs = []
         for idx in range(self.num_path):
-            x = DWCPatchEmbed(self.features, 2 if idx == 0 else 1, name=f"patch_embeds_{idx}")(x, train)
+            x = DWCPatchEmbed(self.features, 2 if idx == 0 else 1, self.ops, name=f"patch_embeds_{idx}")(x, train)
             outs.append(x)
         return outs
 
@@ -98,44 +103,28 @@ class PatchEmbedStage(nn.Module):
 class ConvPosEnc(nn.Module):
     """x + depthwise 3x3 conv of x (CPVT-style position encoding)."""
 
+    ops: Ops = PLAIN
+
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
-        return x + conv(x.shape[-1], 3, groups=x.shape[-1], name="proj")(x)
+        return x + conv(x.shape[-1], 3, groups=x.shape[-1], ops=self.ops, name="proj")(x)
 
 
 class ConvRelPosEnc(nn.Module):
-    """Depthwise convs over head splits of V (windows 3/5/7 over 2/3/3 heads), times Q.
-
-    On the grouped-conv path (ONNX export, GPU) the three convs are one depthwise conv with the
-    largest window, the smaller kernels embedded at its centre with zeros around them: the same
-    sums, but one Conv instead of Slice/Conv/Concat per split, which costs ONNX Runtime a layout
-    reorder per branch. The CPU path keeps the three shifted-sum convs (fewer taps).
-    """
+    """Depthwise convs over head splits of V (windows 3/5/7 over 2/3/3 heads), times Q
+    (`conv_list_K`, one per window; `Ops.split_depthwise` runs them)."""
 
     num_heads: int
     window: tuple[tuple[int, int], ...]
+    ops: Ops = PLAIN
 
     @nn.compact
     def __call__(self, q: jax.Array, v: jax.Array) -> jax.Array:
         # q, v: (B, H, W, C) with channel index head·Ch + c, as the official rearrange.
         ch = v.shape[-1] // self.num_heads
-        if not layers.use_shifted():
-            big = max(win for win, _ in self.window)
-            kernels, biases = [], []
-            for k, (win, split) in enumerate(self.window):
-                kernel, bias = layers.ConvParams(split * ch, win, name=f"conv_list_{k}")()
-                d = (big - win) // 2
-                kernels.append(jnp.pad(kernel, ((d, d), (d, d), (0, 0), (0, 0))))
-                biases.append(bias)
-            y = layers.grouped_conv(v, jnp.concatenate(kernels, axis=-1), big // 2, groups=v.shape[-1])
-            return q * (y + jnp.concatenate(biases))
-        outs, start = [], 0
-        for k, (win, split) in enumerate(self.window):
-            width = split * ch
-            part = v[..., start:start + width]
-            outs.append(conv(width, win, groups=width, name=f"conv_list_{k}")(part))
-            start += width
-        return q * jnp.concatenate(outs, axis=-1)
+        kernels, biases = zip(*(layers.ConvParams(split * ch, win, name=f"conv_list_{k}")()
+                                for k, (win, split) in enumerate(self.window)))
+        return q * self.ops.split_depthwise(v, kernels, biases)
 
 
 def _head_block_mask(channels: int, heads: int, scale: float) -> jax.Array:
@@ -153,11 +142,12 @@ class FactorAttConvRelPosEnc(nn.Module):
     """
 
     num_heads: int
+    ops: Ops = PLAIN
 
     @nn.compact
     def __call__(self, x: jax.Array, crpe: nn.Module) -> jax.Array:
         b, h, w, c = x.shape
-        qkv = layers.Dense(3 * c, name="qkv")(x)
+        qkv = layers.Dense(3 * c, ops=self.ops, name="qkv")(x)
         # Channel order of qkv is (q/k/v, head, c): three contiguous thirds.
         q, k, v = jnp.split(qkv.reshape(b, h * w, 3 * c), 3, axis=-1)  # (B, N, C) each
         k_softmax = jax.nn.softmax(k, axis=1)  # over all tokens, per channel
@@ -166,16 +156,17 @@ class FactorAttConvRelPosEnc(nn.Module):
         factor_att = jnp.einsum("bnk,bkv->bnv", q, k_t_v)
         image = (b, h, w, c)
         out = factor_att.reshape(image) + crpe(q.reshape(image), v.reshape(image))
-        return layers.Dense(c, name="proj")(out)
+        return layers.Dense(c, ops=self.ops, name="proj")(out)
 
 
 class Mlp(nn.Module):
     hidden: int
+    ops: Ops = PLAIN
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
-        y = layers.gelu(layers.Dense(self.hidden, name="fc1")(x))
-        return layers.Dense(x.shape[-1], name="fc2")(y)
+        y = layers.gelu(layers.Dense(self.hidden, ops=self.ops, name="fc1")(x))
+        return layers.Dense(x.shape[-1], ops=self.ops, name="fc2")(y)
 
 
 def layer_norm(name: str) -> nn.LayerNorm:
@@ -187,12 +178,13 @@ class MHCABlock(nn.Module):
 
     num_heads: int
     mlp_ratio: int
+    ops: Ops = PLAIN
 
     @nn.compact
     def __call__(self, x: jax.Array, cpe: nn.Module, crpe: nn.Module) -> jax.Array:
         x = cpe(x)
-        x = x + FactorAttConvRelPosEnc(self.num_heads, name="factoratt_crpe")(layer_norm("norm1")(x), crpe)
-        return x + Mlp(x.shape[-1] * self.mlp_ratio, name="mlp")(layer_norm("norm2")(x))
+        x = x + FactorAttConvRelPosEnc(self.num_heads, self.ops, name="factoratt_crpe")(layer_norm("norm1")(x), crpe)
+        return x + Mlp(x.shape[-1] * self.mlp_ratio, self.ops, name="mlp")(layer_norm("norm2")(x))
 
 
 class MHCAEncoder(nn.Module):
@@ -200,26 +192,29 @@ class MHCAEncoder(nn.Module):
     num_heads: int
     mlp_ratio: int
     crpe_window: tuple[tuple[int, int], ...]
+    ops: Ops = PLAIN
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
-        cpe = ConvPosEnc(name="cpe")
-        crpe = ConvRelPosEnc(self.num_heads, self.crpe_window, name="crpe")
+        cpe = ConvPosEnc(self.ops, name="cpe")
+        crpe = ConvRelPosEnc(self.num_heads, self.crpe_window, self.ops, name="crpe")
         for idx in range(self.num_layers):
-            x = MHCABlock(self.num_heads, self.mlp_ratio, name=f"MHCA_layers_{idx}")(x, cpe, crpe)
+            x = MHCABlock(self.num_heads, self.mlp_ratio, self.ops, name=f"MHCA_layers_{idx}")(x, cpe, crpe)
         return x
 
 
 class ResBlock(nn.Module):
     """The stage's inverted-residual conv path (`InvRes`): 1x1-BN-Hswish, dw3x3-BN-Hswish, 1x1-BN, + x."""
 
+    ops: Ops = PLAIN
+
     @nn.compact
     def __call__(self, x: jax.Array, train: bool = False) -> jax.Array:
         c = x.shape[-1]
-        feat = ConvBN(c, act=hardswish, name="conv1")(x, train)
-        feat = conv(c, 3, groups=c, use_bias=False, name="dwconv")(feat)
-        feat = hardswish(batch_norm(train, name="norm")(feat))
-        feat = ConvBN(c, name="conv2")(feat, train)
+        feat = ConvBN(c, act=hardswish, ops=self.ops, name="conv1")(x, train)
+        feat = conv(c, 3, groups=c, use_bias=False, ops=self.ops, name="dwconv")(feat)
+        feat = hardswish(batch_norm(train, name="norm", ops=self.ops)(feat))
+        feat = ConvBN(c, ops=self.ops, name="conv2")(feat, train)
         return x + feat
 
 
@@ -230,33 +225,37 @@ class MHCAStage(nn.Module):
     mlp_ratio: int
     num_path: int
     crpe_window: tuple[tuple[int, int], ...]
+    ops: Ops = PLAIN
 
     @nn.compact
     def __call__(self, inputs: Sequence[jax.Array], train: bool = False) -> jax.Array:
-        outs = [ResBlock(name="InvRes")(inputs[0], train)]
+        outs = [ResBlock(self.ops, name="InvRes")(inputs[0], train)]
         for idx, x in enumerate(inputs):
-            outs.append(MHCAEncoder(self.num_layers, self.num_heads, self.mlp_ratio, self.crpe_window,
+            outs.append(MHCAEncoder(self.num_layers, self.num_heads, self.mlp_ratio, self.crpe_window, self.ops,
                                     name=f"mhca_blks_{idx}")(x))
-        return ConvBN(self.out_features, act=hardswish, name="aggregate")(jnp.concatenate(outs, -1), train)
+        return ConvBN(self.out_features, act=hardswish, ops=self.ops, name="aggregate")(jnp.concatenate(outs, -1),
+                                                                                         train)
 
 
 class MPViT(nn.Module):
-    """MPViT returning 5 NHWC features at strides 2, 4, 8, 16, 32 (channels `config.feature_channels`)."""
+    """MPViT returning 5 NHWC features at strides 2, 4, 8, 16, 32 (channels `config.feature_channels`).
+    `ops`: the op set its layers run (`borejax.ops`)."""
 
     config: MPViTConfig = MPViTConfig()
+    ops: Ops = PLAIN
 
     @nn.compact
     def __call__(self, x: jax.Array, train: bool = False) -> list[jax.Array]:
         layers.check_multiple_of_32(x, "MPViT")
-        cfg = self.config
+        cfg, ops = self.config, self.ops
         dims = cfg.embed_dims
-        x = ConvBN(dims[0] // 2, 3, stride=2, padding=1, act=hardswish, name="stem_0")(x, train)
-        x = ConvBN(dims[0], 3, stride=1, padding=1, act=hardswish, name="stem_1")(x, train)
+        x = ConvBN(dims[0] // 2, 3, stride=2, padding=1, act=hardswish, ops=ops, name="stem_0")(x, train)
+        x = ConvBN(dims[0], 3, stride=1, padding=1, act=hardswish, ops=ops, name="stem_1")(x, train)
         features = [x]
         n = len(dims)
         for i in range(n):
-            att_inputs = PatchEmbedStage(dims[i], cfg.num_path[i], name=f"patch_embed_stages_{i}")(x, train)
+            att_inputs = PatchEmbedStage(dims[i], cfg.num_path[i], ops, name=f"patch_embed_stages_{i}")(x, train)
             x = MHCAStage(dims[min(i + 1, n - 1)], cfg.num_layers[i], cfg.num_heads, cfg.mlp_ratio,
-                          cfg.num_path[i], cfg.crpe_window, name=f"mhca_stages_{i}")(att_inputs, train)
+                          cfg.num_path[i], cfg.crpe_window, ops, name=f"mhca_stages_{i}")(att_inputs, train)
             features.append(x)
         return features

@@ -73,6 +73,7 @@ def run(args: argparse.Namespace) -> dict:
     from borejax.data import pipeline
     from borejax.data.synthetic import ensure_default_dataset
     from borejax.evaluate import evaluate_depth
+    from borejax import ops
     from borejax.models import DepthNet, init_variables, normalize_image
 
     try:
@@ -88,7 +89,7 @@ def run(args: argparse.Namespace) -> dict:
     dataset = "synthetic"
 
     imgs, depths = _load_training_frames(root, height, width)
-    net = DepthNet()
+    net = DepthNet(ops=ops.for_backend())
     variables = init_variables(net, args.seed, jax.ShapeDtypeStruct((1, height, width, 3), jnp.float32), train=False)
     tx = optax.adam(args.lr)
 

@@ -42,13 +42,14 @@ def _parse_size(text: str) -> tuple[int, int]:
 
 
 def run(args: argparse.Namespace) -> dict[str, Any]:
+    from borejax import ops
     from borejax.models import DepthNet, init_variables
 
     iters = 3 if args.quick else args.iters
     warmup = 1 if args.quick else 3
     sizes = [_parse_size(s) for s in args.sizes.split(",") if s]
     peak = common.matmul_peak_gflops(1024 if args.quick else 2048, iters=3 if args.quick else 10)
-    model = DepthNet(encoder=args.encoder)
+    model = DepthNet(encoder=args.encoder, ops=ops.for_backend())
     variables = init_variables(model, 0, jnp.zeros((1, 64, 64, 3)))
     forward = jax.jit(model.apply)
     rows = []

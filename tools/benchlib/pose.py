@@ -112,6 +112,7 @@ def run(args: argparse.Namespace) -> dict:
     from borejax.data import io as dio
     from borejax.data.synthetic import ensure_default_dataset, pose_vector, relative_pose
     from borejax.infer import UserError, load_depthnet
+    from borejax import ops
     from borejax.models import PoseNet, normalize_image
 
     if not args.checkpoint:
@@ -132,7 +133,7 @@ def run(args: argparse.Namespace) -> dict:
         raise SystemExit(f"bench pose: {exc}") from None
     if args.quick:
         scenes = scenes[:1]
-    pose_net = PoseNet()
+    pose_net = PoseNet(ops=ops.for_backend())
     pose_jit = jax.jit(lambda a, b: pose_net.apply(pose_vars, normalize_image(a), normalize_image(b), train=False))
     depth_jit = jax.jit(lambda x: depth_net.apply(depth_vars, normalize_image(x), train=False))
     pose_fn = lambda a, b: _in_chunks(pose_jit, a, b)  # noqa: E731

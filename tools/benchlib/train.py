@@ -64,7 +64,7 @@ def build(size: str, batch: int, encoder: str):
     import jax
     import numpy as np
 
-    from borejax import losses, steps, train
+    from borejax import losses, ops, steps, train
     from borejax.models import SegNet, init_variables
 
     h, w = (int(v) for v in size.split("x"))
@@ -79,7 +79,7 @@ def build(size: str, batch: int, encoder: str):
 
     key = jax.random.PRNGKey(0)
     depth_net, pose_net, params, stats = train.init_depth_pose(Cfg, 0, h, w)
-    teacher = SegNet(num_classes=7, encoder=encoder + ("_mlp4" if encoder == "mpvit_tiny" else ""))
+    teacher = SegNet(num_classes=7, encoder=encoder + ("_mlp4" if encoder == "mpvit_tiny" else ""), ops=ops.for_backend())
     teacher_vars = init_variables(teacher, 1, np.zeros((1, h, w, 3), np.float32), train=False)
     state = steps.TrainState.create(params, stats, train.make_optimizer(1e-4, Cfg))
     step = train.ShardedStep(steps.make_depth_step(depth_net, pose_net, losses.LossWeights(), teacher),
