@@ -253,6 +253,24 @@ def test_init_variables_matches_module_init_structure():
     assert np.all(fast["batch_stats"]["encoder"]["encoder"]["bn1"]["var"] == 1)
 
 
+def test_init_variables_draws_what_the_layers_declare():
+    """Every kernel of init_variables and of module.init (the layers' declared initialisers) has
+    the same LeCun scale and truncation; biases, scales and statistics agree exactly."""
+    x = jnp.zeros((1, 64, 64, 3))
+    fast = flax.traverse_util.flatten_dict(init_variables(PoseNet(), 3, x, x))
+    declared = flax.traverse_util.flatten_dict(jax.jit(PoseNet().init)(jax.random.PRNGKey(3), x, x))
+    assert fast.keys() == declared.keys()
+    for path, a in fast.items():
+        b = np.asarray(declared[path])
+        if path[-1] != "kernel":
+            np.testing.assert_array_equal(a, b)
+            continue
+        bound = 2 / np.sqrt(np.prod(a.shape[:-1])) / 0.8796
+        assert np.abs(a).max() <= bound and np.abs(b).max() <= bound * (1 + 1e-6)
+        if a.size >= 10_000:
+            assert abs(float(np.std(a)) / float(np.std(b)) - 1) < 0.05, path
+
+
 # --- layers ------------------------------------------------------------------------------------
 
 

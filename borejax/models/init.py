@@ -2,9 +2,10 @@
 
 `module.init` under jit compiles one random-number program per parameter (about 600 for DepthNet)
 and takes minutes on a small CPU; run eagerly it is no faster. `init_variables` traces the module
-once (`jax.eval_shape`) for the structure and fills it with numpy: the same distributions as flax's
-defaults for these networks (truncated-normal LeCun kernels, zero biases, unit scales, BatchNorm
-statistics 0 / 1), deterministic in `seed`, not bit-identical to `module.init`.
+once (`jax.eval_shape`) for the structure and fills it with numpy: the distributions that the layers
+declare (`layers.KERNEL_INIT`: LeCun normal truncated at ±2σ; `layers.BIAS_INIT`: zeros; BatchNorm
+scales 1, statistics 0 / 1; tests/test_models.py checks them against `module.init`), deterministic
+in `seed`, not bit-identical to `module.init`.
 """
 
 from __future__ import annotations
