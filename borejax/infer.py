@@ -84,6 +84,7 @@ def load_depthnet(checkpoint: str | os.PathLike) -> tuple[Any, dict, dict]:
     Raises UserError naming the folder when it is missing, not a DepthNet checkpoint, or holds
     variables whose names / shapes do not fit ``DepthNet(metadata["encoder"])``.
     """
+    from borejax import ops
     from borejax.checkpoint import MismatchError, check_fits, load_variables
     from borejax.convert import expected_shapes
     from borejax.models import DepthNet
@@ -98,7 +99,7 @@ def load_depthnet(checkpoint: str | os.PathLike) -> tuple[Any, dict, dict]:
         raise UserError(f"--checkpoint {checkpoint}: holds a {meta.get('model')!r} model, expected 'depthnet'")
     encoder = meta.get("encoder", "mpvit_tiny")
     try:
-        model = DepthNet(encoder=encoder)
+        model = DepthNet(encoder=encoder, ops=ops.for_backend())
         fresh = expected_shapes("depthnet", encoder=encoder)  # the converter's table of a fresh DepthNet
     except ValueError as exc:  # an encoder name borejax does not know
         raise UserError(f"--checkpoint {checkpoint}: {exc}") from None

@@ -40,7 +40,7 @@ import orbax.checkpoint as ocp
 from tqdm import tqdm
 
 from borejax import checkpoint as bj_checkpoint
-from borejax import config_cli, losses, runtime, steps
+from borejax import config_cli, losses, ops, runtime, steps
 from borejax.config_cli import DEFAULT_CONFIG, config_fields, load_config_file  # noqa: F401 (re-exported)
 from borejax.models import DepthNet, PoseNet, SegNet, init_variables
 from borejax.models.mpvit import ENCODER_CONFIGS
@@ -96,10 +96,10 @@ def plan_stages(config: ml_collections.ConfigDict) -> dict[str, Stage]:
 # networks and the weights they start from
 
 def make_nets(config, names=("depth", "pose")) -> dict:
-    """The networks by name, built in this one place."""
-    build = {"depth": lambda: DepthNet(encoder=config.model.encoder),
-             "pose": lambda: PoseNet(),
-             "seg": lambda: SegNet(num_classes=config.model.num_classes, encoder=config.model.teacher_encoder)}
+    """The networks by name, built in this one place, with the op set `model.fast_cpu_ops` selects."""
+    kw = {"ops": ops.for_backend(config.model.fast_cpu_ops)}
+    build = {"depth": lambda: DepthNet(encoder=config.model.encoder, **kw), "pose": lambda: PoseNet(**kw),
+             "seg": lambda: SegNet(num_classes=config.model.num_classes, encoder=config.model.teacher_encoder, **kw)}
     return {name: build[name]() for name in names}
 
 

@@ -93,6 +93,7 @@ class _Model:
     encoder = "mpvit_micro"
     init_depth = ""
     init_pose = ""
+    fast_cpu_ops = True
 
 
 class _Cfg:

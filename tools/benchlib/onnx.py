@@ -190,6 +190,7 @@ def run(args=None) -> dict:
     import jax
     import numpy as np
 
+    from borejax import ops
     from borejax.export import graph as graph_opt
     from borejax.export import onnx as bx_onnx
     from borejax.export import quantize
@@ -206,7 +207,7 @@ def run(args=None) -> dict:
     batches = (1, 2) if quick else BATCHES
     peak, peak_src = peak_gflops()
     encoder, variables, weights = _variables(args, quick)
-    model = DepthNet(encoder=encoder)
+    model = DepthNet(encoder=encoder, ops=ops.for_backend())  # the JAX rows: as borejax-infer runs
     rows: list[dict] = []
     tmp_dir = tempfile.TemporaryDirectory(prefix="borejax-bench-onnx-")
     calibration = _calibration_root(args, quick, tmp_dir.name)
