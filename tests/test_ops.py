@@ -51,7 +51,7 @@ def _dense(shape, bias=True):
 
 def _bn(shape):
     args = (_normal(0, shape, 2.0) + 1, 1 + _normal(1, shape[-1:], 0.3), _normal(2, shape[-1:], 0.3))
-    return Case(f"batch_norm-{len(shape)}d", lambda o: lambda x, g, b: o.batch_norm(x, g, b, 1e-5), args)
+    return Case("batch_norm-" + "x".join(map(str, shape)), lambda o: lambda x, g, b: o.batch_norm(x, g, b, 1e-5), args)
 
 
 def _pool(size):
@@ -154,7 +154,7 @@ def test_gradients_numerically(case):
     for op_set in (PLAIN, CPU):
         f = case.call(op_set)
         weights = [_normal(9, a.shape) for a in jax.tree.leaves(jax.eval_shape(f, *case.args))]
-        check_grads(_loss(f, weights), case.args, order=1, modes=("rev",), eps=1e-2, atol=5e-2, rtol=5e-2)
+        check_grads(jax.jit(_loss(f, weights)), case.args, order=1, modes=("rev",), eps=1e-2, atol=5e-2, rtol=5e-2)
 
 
 @pytest.mark.parametrize("shape", [(2, 5, 7, 24), (16, 3), (2, 4, 6, 9)])
