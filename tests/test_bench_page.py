@@ -27,9 +27,11 @@ def _args(results, page_path, check=False):
 def test_table_is_rebuilt_between_the_markers_and_check_sees_a_stale_one(tmp_path):
     results = tmp_path / "benchmarks"
     results.mkdir()
-    _write(results, "suite.json", section="suite", command="python tools/bench.py suite",
-           rows=[{"tier": "fast", "seconds": 150.0, "result": "10 passed"},
-                 {"tier": "all", "seconds": 540.0, "result": "12 passed"}])
+    # one section's results in two files (each tier run on its own): both appear
+    _write(results, "suite_all.json", section="suite", command="python tools/bench.py suite --tiers all",
+           rows=[{"tier": "all", "seconds": 540.0, "result": "12 passed"}])
+    _write(results, "suite_fast.json", section="suite", command="python tools/bench.py suite",
+           rows=[{"tier": "fast", "seconds": 150.0, "result": "10 passed"}])
     _write(results, "torch.json", section="torch", command="python tools/bench.py torch",
            rows=[{"size": "256x320", "batch": 4, "impl": "borejax (jit)", "median_s": 2.0, "compile_s": 30.0,
                   "peak_rss_mb": 4096.0},
@@ -47,7 +49,7 @@ def test_table_is_rebuilt_between_the_markers_and_check_sees_a_stale_one(tmp_pat
     assert "old table" not in text and text.endswith("## Tried and rejected\n- x\n")
     table = text.split(page.START)[1].split(page.END)[0]
     # torch rows come before the suite's (ORDER), the quick run is ignored, each row names command/date/host
-    assert table.index("train step") < table.index("fast tier")
+    assert table.index("train step") < table.index("everything") < table.index("fast tier")
     assert "2.00 s vs PyTorch 5.00 s (2.50x)" in table and "30 s" in table and "4.0 GiB (PyTorch 2.0 GiB)" in table
     assert "2.5 min (10 passed)" in table and "9.0 min (12 passed)" in table and "1 passed" not in table
     assert table.count("Test CPU (avx2), 2 cores") == table.count("\n| ") - 1

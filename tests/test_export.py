@@ -28,8 +28,11 @@ from tests.test_infer import BATCH, H, W, make_checkpoint
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 # A module fixture is built once per xdist worker: the tests of one export stay on one worker
-# (pyproject's --dist loadgroup), else a second worker exports the network again.
-GOLDEN_GROUP = pytest.mark.xdist_group("export_golden")
+# (pyproject's --dist loadgroup), else a second worker exports the network again. A whole
+# DepthNet export (trace, clean-up, parity run): the slow tier; the small graphs below keep the
+# export module in the fast one.
+def GOLDEN_GROUP(test):  # noqa: N802 (a decorator named as the group marks beside it)
+    return pytest.mark.slow(pytest.mark.xdist_group("export_golden")(test))
 # The dynamic-batch export (a second full trace, with fp16) is in the slow tier.
 def DYNAMIC_GROUP(test):  # noqa: N802 (a decorator named as the group marks beside it)
     return pytest.mark.slow(pytest.mark.xdist_group("export_dynamic")(test))

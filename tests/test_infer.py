@@ -274,6 +274,7 @@ def test_checkpoint_metadata_roundtrip(setup):
     assert meta["model"] == "depthnet"
 
 
+@pytest.mark.slow  # two `python -m borejax.infer` processes
 def test_command_line_keeps_the_compiled_forward_in_the_cache(setup, tmp_path):
     """`python -m borejax.infer` stores its compiled forward in BOREJAX_JAX_CACHE; run again, it
     loads it (the cache unchanged) and writes the same depth."""

@@ -331,6 +331,7 @@ def _grouped_convs_and_custom_vjps(f, *args) -> tuple[int, int]:
     return tuple(counts)
 
 
+@pytest.mark.slow  # two whole networks, traced and compiled on both op sets
 def test_op_sets_run_the_same_networks():
     """DepthNet and PoseNet on the CPU and plain op sets: the same variables, outputs and
     gradients in training mode; the plain trace has grouped convs and no written-out VJP, the CPU

@@ -84,7 +84,7 @@ def masked_lower_median(x: Array, mask: Array) -> Array:
     The value at index (n − 1) // 2 of the n valid values in sorted order, found without sorting:
     masked-out values become +inf, and a bitwise search over order-preserving integer keys finds
     the smallest key with more than (n − 1) // 2 keys at or below it (32 counting passes).
-    XLA:CPU's sort took 12x longer (106 against 8.6 ms at 4x256x320, forward+backward;
+    XLA:CPU's sort is an order of magnitude slower here (forward+backward;
     BENCHMARKS.md). The result is differentiable in x: the gradient goes to the selected pixel,
     the first in raster order if several hold the median value.
     """

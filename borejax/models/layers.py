@@ -30,7 +30,7 @@ def hardswish(x: jax.Array) -> jax.Array:
 
 def gelu(x: jax.Array) -> jax.Array:
     """Exact GELU, x·(1 + erf(x/√2))/2, as torch.nn.GELU() computes it — not the tanh approximation.
-    (jax.nn.gelu(approximate=False) goes through erfc, about 3x slower on CPU.)"""
+    (jax.nn.gelu(approximate=False) goes through erfc, which is slower on CPU.)"""
     return 0.5 * x * (1.0 + jax.lax.erf(x * np.float32(np.sqrt(0.5))))
 
 

@@ -1,6 +1,6 @@
 """The fast CPU op set: the same functions as `borejax.ops.plain`, written for XLA:CPU.
 
-XLA:CPU's grouped convolution is 10-30x slower than a sum of shifted, scaled copies; it
+XLA:CPU's grouped convolution is many times slower than a sum of shifted, scaled copies; it
 reduces over the major axes of an activation with a slow tree of reduce-windows; and it fuses
 element-wise producers into every consumer of a tensor read many times. The kernels here step
 around that, most with a written-out gradient (custom VJP). Same variables, same values up to
@@ -291,7 +291,7 @@ max_pool.defvjp(_max_pool_fwd, _max_pool_bwd)
 
 # --- dense convolution on small maps ----------------------------------------------------------
 
-# XLA:CPU's convolution is 30-80x slower when its input or output map has 2 to 8 pixels than on
+# XLA:CPU's convolution is far slower when its input or output map has 2 to 8 pixels than on
 # a 3x3 map (forward and input gradient, any batch size, 512 channels; BENCHMARKS.md).
 _SLOW_MAP_PIXELS = (2, 8)
 _MIN_FAST_SIDE = 3

@@ -107,19 +107,18 @@ ORDER = tuple(EXTRACTORS)
 
 
 def headline(results: pathlib.Path) -> list[dict]:
-    found = {}
+    """The table's rows from every non-quick section JSON under `results`, by section (ORDER),
+    then file name."""
+    found = []
     for path in sorted(results.glob("*.json")):
         d = json.loads(path.read_text())
         if d.get("section") in EXTRACTORS and not d.get("quick"):
-            found[d["section"]] = (path, d)
+            found.append((ORDER.index(d["section"]), path.name, d))
     rows = []
-    for section in ORDER:
-        if section not in found:
-            continue
-        path, d = found[section]
+    for _, _, d in sorted(found, key=lambda t: t[:2]):
         machine = d.get("machine", {})
         host = f"{machine.get('cpu_model', '?')}, {machine.get('cpu_count', '?')} cores"
-        for figure, value in EXTRACTORS[section](d):
+        for figure, value in EXTRACTORS[d["section"]](d):
             rows.append({"figure": figure, "value": value, "command": f"`{d.get('command', '?')}`",
                          "date": d.get("date", "?") + (f" ({d['commit']})" if d.get("commit") else ""), "host": host})
     return rows
