@@ -52,8 +52,10 @@ def test_table_is_rebuilt_between_the_markers_and_check_sees_a_stale_one(tmp_pat
     assert table.index("train step") < table.index("everything") < table.index("fast tier")
     assert "2.00 s vs PyTorch 5.00 s (2.50x)" in table and "30 s" in table and "4.0 GiB (PyTorch 2.0 GiB)" in table
     assert "2.5 min (10 passed)" in table and "9.0 min (12 passed)" in table and "1 passed" not in table
-    assert table.count("Test CPU (avx2), 2 cores") == table.count("\n| ") - 1
-    assert "`python tools/bench.py suite`" in table and "2026-12-22 (abc1234)" in table
+    # each row cites its file's source, listed once under the table with command, date, commit, host
+    sources = [line for line in table.splitlines() if line.startswith("[")]
+    assert len(sources) == 3 and all("Test CPU (avx2), 2 cores" in s and "2026-12-22 (abc1234)" in s for s in sources)
+    assert "`python tools/bench.py suite`" in sources[2] and "| [3] |" in table.split("fast tier")[1].split("\n")[0]
     page.run(_args(results, md, check=True))  # now up to date: no SystemExit
 
 

@@ -19,6 +19,7 @@ import datetime
 import importlib
 import json
 import pathlib
+import shlex
 import subprocess
 import sys
 
@@ -98,7 +99,7 @@ def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     result = {"section": args.section, "quick": args.quick, "machine": common.machine(),
               "date": datetime.date.today().isoformat(), "commit": _commit(),
-              "command": "python tools/bench.py " + " ".join(argv), **result}
+              "command": "python tools/bench.py " + shlex.join(argv), **result}
     print(f"## {args.section}\n")
     print(common.markdown_table(result["rows"], result["columns"]))
     for note in result.get("notes", []):

@@ -4,7 +4,8 @@ sections wrote with `--json` (by default every benchmarks/*.json).
   python tools/bench.py page                       # rewrite the table in BENCHMARKS.md
   python tools/bench.py page --check               # exit 1 if the page's table is not the JSON's
 
-Each headline row names the figure, its value, the command that made it, the date and the host.
+Each headline row names the figure, its value and its source: the command that made it, the date,
+the commit and the host, listed under the table.
 Only the part of BENCHMARKS.md between the two marker lines is rewritten.
 """
 
@@ -19,7 +20,7 @@ ROOT = pathlib.Path(__file__).resolve().parents[2]
 START = "<!-- headline table: made by `python tools/bench.py page` from benchmarks/*.json; do not edit -->"
 END = "<!-- end of headline table -->"
 DESCRIPTION = "rebuild BENCHMARKS.md's headline table from benchmarks/*.json"
-COLUMNS = [("figure", "figure"), ("value", "value"), ("command", "command"), ("date", "date"), ("host", "host")]
+COLUMNS = [("figure", "figure"), ("value", "value"), ("source", "source")]
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -106,32 +107,36 @@ EXTRACTORS = {"infer": _rows_infer, "torch": _rows_torch, "run": _rows_run, "sui
 ORDER = tuple(EXTRACTORS)
 
 
-def headline(results: pathlib.Path) -> list[dict]:
+def headline(results: pathlib.Path) -> tuple[list[dict], list[str]]:
     """The table's rows from every non-quick section JSON under `results`, by section (ORDER),
-    then file name."""
+    then file name, and the sources they cite: "command — date (commit), host", one per file."""
     found = []
     for path in sorted(results.glob("*.json")):
         d = json.loads(path.read_text())
         if d.get("section") in EXTRACTORS and not d.get("quick"):
             found.append((ORDER.index(d["section"]), path.name, d))
-    rows = []
-    for _, _, d in sorted(found, key=lambda t: t[:2]):
+    rows, sources = [], []
+    for _, name, d in sorted(found, key=lambda t: t[:2]):
+        figures = EXTRACTORS[d["section"]](d)
+        if not figures:
+            continue
         machine = d.get("machine", {})
-        host = f"{machine.get('cpu_model', '?')}, {machine.get('cpu_count', '?')} cores"
-        for figure, value in EXTRACTORS[d["section"]](d):
-            rows.append({"figure": figure, "value": value, "command": f"`{d.get('command', '?')}`",
-                         "date": d.get("date", "?") + (f" ({d['commit']})" if d.get("commit") else ""), "host": host})
-    return rows
+        sources.append(f"`{d.get('command', '?')}` — {d.get('date', '?')}"
+                       + (f" ({d['commit']})" if d.get("commit") else "")
+                       + f", {machine.get('cpu_model', '?')}, {machine.get('cpu_count', '?')} cores; benchmarks/{name}")
+        rows += [{"figure": figure, "value": value, "source": f"[{len(sources)}]"} for figure, value in figures]
+    return rows, sources
 
 
-def render(rows: list[dict]) -> str:
+def render(rows: list[dict], sources: list[str]) -> str:
     lines = ["| " + " | ".join(h for _, h in COLUMNS) + " |", "|" + "---|" * len(COLUMNS)]
     lines += ["| " + " | ".join(str(r[k]) for k, _ in COLUMNS) + " |" for r in rows]
-    return "\n".join(lines)
+    lines += [""] + [f"[{i}] {src}  " for i, src in enumerate(sources, 1)]
+    return "\n".join(lines).rstrip()
 
 
 def run(args: argparse.Namespace) -> dict:
-    rows = headline(args.results)
+    rows, sources = headline(args.results)
     if not rows:
         raise SystemExit(f"bench page: no section JSON under {args.results} (run e.g. "
                          "`python tools/bench.py torch --json benchmarks/torch.json`)")
@@ -140,7 +145,7 @@ def run(args: argparse.Namespace) -> dict:
         raise SystemExit(f"bench page: {args.page} has no marker lines {START!r} ... {END!r}")
     head, rest = text.split(START, 1)
     _, tail = rest.split(END, 1)
-    new = head + START + "\n" + render(rows) + "\n" + END + tail
+    new = head + START + "\n" + render(rows, sources) + "\n" + END + tail
     if args.check:
         if new != text:
             print(f"bench page: {args.page}'s table differs from {args.results}/*.json; run python tools/bench.py page",

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import pathlib
 import subprocess
 import sys
@@ -38,6 +39,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--workdir", type=pathlib.Path, default=None,
                         help="workdir to train into (default: a fresh temporary folder, removed afterwards)")
     parser.add_argument("--existing", action="store_true", help="do not train: read the finished --workdir")
+    parser.add_argument("--warm-cache", action="store_true",
+                        help="use the user's compilation cache (default: an empty one, as a first run meets)")
 
 
 def stage_rows(workdir: pathlib.Path) -> list[dict]:
@@ -68,9 +71,11 @@ def run(args: argparse.Namespace) -> dict:
             raise SystemExit("bench run: --existing needs --workdir DIR (a finished training run)")
         workdir, wall = args.workdir, None
     else:
-        tmp = None
+        tmp = tempfile.TemporaryDirectory(prefix="borejax_bench_run_")
+        env = dict(os.environ)
+        if not args.warm_cache:
+            env["BOREJAX_JAX_CACHE"] = str(pathlib.Path(tmp.name) / "jax_cache")
         if args.workdir is None:
-            tmp = tempfile.TemporaryDirectory(prefix="borejax_bench_run_")
             workdir = pathlib.Path(tmp.name) / "run"
         else:
             workdir = args.workdir
@@ -81,16 +86,17 @@ def run(args: argparse.Namespace) -> dict:
         if config:
             cmd[3:3] = ["--config", config]
         t0 = time.perf_counter()
-        subprocess.run(cmd, check=True)
+        subprocess.run(cmd, check=True, env=env)
         wall = time.perf_counter() - t0
-        notes.append(f"`{' '.join(cmd[1:])}`: {wall:.0f} s wall, compiling and the first use's dataset "
-                     "rendering included")
+        notes.append(f"`{' '.join(cmd[1:])}`: {wall:.0f} s wall, "
+                     + ("the user's compilation cache" if args.warm_cache else "an empty compilation cache (every "
+                        "step compiled, as on a first run)") + "; the dataset as cached (rendered on first use)")
     rows = stage_rows(workdir)
     if not rows:
         raise SystemExit(f"bench run: no finished stage (<stage>/done.json) under {workdir}")
     total = sum(r["seconds"] or 0 for r in rows)
     rows.append({"stage": "all", "steps": sum(r["steps"] or 0 for r in rows), "seconds": round(wall or total, 1)})
-    if not args.existing and args.workdir is None:
+    if not args.existing:
         tmp.cleanup()
     notes.append("seconds per stage: the trainer's own count (done.json seconds_this_run); 'all': wall time of "
                  "the command when this section ran it, else the sum of the stages")
