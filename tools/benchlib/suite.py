@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import pathlib
 import re
+import shlex
 import subprocess
 import sys
 import time
@@ -41,7 +42,7 @@ def run(args: argparse.Namespace) -> dict:
         res = subprocess.run([sys.executable, *argv], cwd=ROOT, capture_output=True, text=True)
         seconds = time.perf_counter() - t0
         summary = next((ln for ln in reversed(res.stdout.splitlines()) if re.search(r"\d+ (passed|failed)", ln)), "")
-        rows.append({"tier": tier, "command": "python " + " ".join(argv), "seconds": round(seconds, 1),
+        rows.append({"tier": tier, "command": "python " + shlex.join(argv), "seconds": round(seconds, 1),
                      "result": summary.strip("= ") or f"exit status {res.returncode}"})
         if res.returncode != 0:
             print(res.stdout[-3000:], file=sys.stderr)
