@@ -36,6 +36,17 @@ def unique(graph: onnx.GraphProto, base: str) -> str:
     return name
 
 
+def splice(graph: onnx.GraphProto, changes: dict[int, list[onnx.NodeProto]], *, reorder: bool = True) -> None:
+    """Rewrite ``graph.node`` in place: each node whose ``id()`` is a key of ``changes`` becomes
+    that list of nodes (an empty list removes it); then, with ``reorder``, topological order. The
+    ids must be of node objects the caller still holds (its producer map does), so none is reused."""
+    kept = [m for n in graph.node for m in changes.get(id(n), [n])]
+    del graph.node[:]
+    graph.node.extend(kept)
+    if reorder:
+        toposort(graph)
+
+
 def toposort(graph: onnx.GraphProto) -> None:
     """Stable topological order (rewrites may create a node after the consumer of its output)."""
     produced_by = {o: k for k, n in enumerate(graph.node) for o in n.output}

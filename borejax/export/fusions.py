@@ -47,12 +47,12 @@ def fuse_hardswish(model: onnx.ModelProto) -> bool:
         return len(users.get(name, [])) == 1 and name not in outputs
 
     remove: set[int] = set()
-    new_nodes: list[tuple[int, onnx.NodeProto]] = []
-    for k, last in enumerate(g.node):
+    new_nodes: list[tuple[int, onnx.NodeProto]] = []  # (id of the node it replaces, HardSwish)
+    for last in g.node:
         hs = _hardsigmoid_factor(last, producer, single_use) if id(last) not in remove else None
         if hs is not None:
             remove.update({id(last), id(hs)})
-            new_nodes.append((k, helper.make_node("HardSwish", [hs.input[0]], [last.output[0]],
+            new_nodes.append((id(last), helper.make_node("HardSwish", [hs.input[0]], [last.output[0]],
                                                    name=gu.unique(g, hs.output[0] + "_hardswish"))))
             continue
         if last.op_type == "Mul" and len(last.input) == 2:
@@ -80,21 +80,12 @@ def fuse_hardswish(model: onnx.ModelProto) -> bool:
                     or (add.input[1] == a and const_is(add.input[0], 3.0))):
                 continue
             remove.update({id(last), id(mul), id(clip), id(add)})
-            new_nodes.append((k, helper.make_node("HardSwish", [a], [last.output[0]],
+            new_nodes.append((id(last), helper.make_node("HardSwish", [a], [last.output[0]],
                                                    name=gu.unique(g, mul.name + "_hardswish"))))
             break
     if not new_nodes:
         return False
-    kept = []
-    fused = dict(new_nodes)
-    for k, n in enumerate(g.node):
-        if k in fused:
-            kept.append(fused[k])
-        elif id(n) not in remove:
-            kept.append(n)
-    del g.node[:]
-    g.node.extend(kept)
-    gu.toposort(g)
+    gu.splice(g, {**{i: [] for i in remove}, **{i: [node] for i, node in new_nodes}})
     return True
 
 
@@ -259,8 +250,8 @@ def canonical_gelu(model: onnx.ModelProto) -> bool:
             g.initializer.append(numpy_helper.from_array(np.array(value, np.float32), consts[value]))
         return consts[value]
 
-    new_nodes: dict[int, list[onnx.NodeProto]] = {}
-    for k, last in enumerate(g.node):
+    new_nodes: dict[int, list[onnx.NodeProto]] = {}  # id of the node replaced → its nodes
+    for last in g.node:
         if last.op_type != "Mul":
             continue
         for j in (0, 1):
@@ -281,7 +272,7 @@ def canonical_gelu(model: onnx.ModelProto) -> bool:
             if any(len(users[o]) != 1 or o in outputs for o in (h.output[0], pl.output[0], erf_out, sc.output[0])):
                 continue
             a, e, p1, q = (fresh(f"{last.output[0]}_gelu_{s}") for s in ("div", "erf", "add", "mul"))
-            new_nodes[k] = [
+            new_nodes[id(last)] = [
                 helper.make_node("Div", [x, const(1.4142135623730951)], [a]),
                 helper.make_node("Erf", [a], [e]),
                 helper.make_node("Add", [e, const(1.0)], [p1]),
@@ -291,11 +282,7 @@ def canonical_gelu(model: onnx.ModelProto) -> bool:
             break
     if not new_nodes:
         return False
-    out = []
-    for k, n in enumerate(g.node):
-        out.extend(new_nodes.get(k, [n]))
-    del g.node[:]
-    g.node.extend(out)
+    gu.splice(g, new_nodes, reorder=False)
     return True
 
 

@@ -184,15 +184,7 @@ def fuse_resize_and_pad(model: onnx.ModelProto) -> bool:
                 break
     if not replaced:
         return False
-    keep = []
-    for n in g.node:
-        if id(n) in replaced:
-            keep.append(replaced[id(n)])
-        elif id(n) not in dead:
-            keep.append(n)
-    del g.node[:]
-    g.node.extend(keep)
-    gu.toposort(g)
+    gu.splice(g, {**{i: [] for i in dead}, **{i: [node] for i, node in replaced.items()}})
     return True
 
 
