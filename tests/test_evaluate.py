@@ -13,7 +13,7 @@ from borejax import evaluate, metrics
 from borejax.data import pipeline
 from borejax.models import DepthNet
 from borejax.infer import depth_forward
-from tests.test_infer import BATCH, H, W, _rgb, make_checkpoint, random_depthnet_variables
+from tests.test_infer import BATCH, ENCODER, H, W, _rgb, make_checkpoint, random_depthnet_variables
 
 
 @pytest.fixture(scope="module")
@@ -39,7 +39,7 @@ def _batches(root):
 def test_library_matches_metrics_module(data):
     root, _ = data
     variables = random_depthnet_variables(seed=5)
-    model = DepthNet()
+    model = DepthNet(encoder=ENCODER)
     res = evaluate.evaluate_depth(variables, model, _batches(root), "folder", max_depth=10.0)
     assert res["num_images"] == 3 and res["edge_source"] == "Canny on GT depth"
     # Independent recomputation: forward each batch, per-image errors, mean over images.
@@ -68,7 +68,8 @@ def test_library_matches_metrics_module(data):
 def test_baseline_is_the_gt_median_everywhere(data):
     root, _ = data
     variables = random_depthnet_variables(seed=5)
-    res = evaluate.evaluate_depth(variables, DepthNet(), _batches(root), "folder", max_depth=10.0, dbe=False,
+    model = DepthNet(encoder=ENCODER)
+    res = evaluate.evaluate_depth(variables, model, _batches(root), "folder", max_depth=10.0, dbe=False,
                                   baseline=True)
     const = res["constant"]
     assert set(const) == set(metrics.METRIC_NAMES)
@@ -84,7 +85,7 @@ def test_baseline_is_the_gt_median_everywhere(data):
     assert const["abs_rel"] == pytest.approx(np.mean(rels), rel=1e-5)
     assert const["a1"] == pytest.approx(np.mean(a1s), rel=1e-6)
     # the network's own numbers are the ones without the baseline
-    plain = evaluate.evaluate_depth(variables, DepthNet(), _batches(root), "folder", max_depth=10.0, dbe=False)
+    plain = evaluate.evaluate_depth(variables, model, _batches(root), "folder", max_depth=10.0, dbe=False)
     assert all(res[k] == plain[k] for k in metrics.METRIC_NAMES)
 
 
@@ -140,7 +141,7 @@ def test_default_size_is_the_checkpoints_training_size(data, tmp_path, capsys):
     root, _ = data
     ckpt = tmp_path / "trained"
     checkpoint.save_variables(ckpt, random_depthnet_variables(seed=5),
-                              {"model": "depthnet", "encoder": "mpvit_tiny", "height": H, "width": W})
+                              {"model": "depthnet", "encoder": ENCODER, "height": H, "width": W})
     assert evaluate.main(["--checkpoint", str(ckpt), "--dataset", "folder", "--data-dir", str(root),
                           "--batch-size", str(BATCH), "--no-progress", "--no-dbe"]) == 0
     assert f"3 images at {H}x{W}," in capsys.readouterr().out

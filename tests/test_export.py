@@ -14,6 +14,7 @@ import pathlib
 
 import jax
 import jax.numpy as jnp
+import flax
 import flax.linen as nn
 import numpy as np
 import onnx
@@ -24,7 +25,7 @@ from borejax.export import onnx as bx_onnx
 from borejax.infer import depth_forward
 from borejax.models import DepthNet
 from borejax.models.layers import IMAGENET_MEAN, IMAGENET_STD, ConvBN, batch_norm, conv, hardswish
-from tests.test_infer import BATCH, H, W, make_checkpoint
+from tests.test_infer import BATCH, ENCODER, H, W, make_checkpoint
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 # A module fixture is built once per xdist worker: the tests of one export stay on one worker
@@ -164,12 +165,17 @@ def test_dynamic_batch_export_matches_jax(dynamic_export):
     assert not {"Shape", "Range", "Squeeze", "Unsqueeze"} & set(ops), ops
     # and the SCE blocks need no channel Gather (their multiplier-2 convs are split in two).
     assert ops["Resize"] == 5 and ops["Pad"] == 6 and "Gather" not in ops, ops
-    # and the tokens' dense layers are MatMuls (broadcast over the symbolic batch), not Einsums.
-    assert "Einsum" not in ops and ops["MatMul"] == 138, ops
     variables, _ = checkpoint.load_variables(ckpt)
+    # and the tokens' dense layers and each factorised attention's two products are MatMuls
+    # (broadcast over the symbolic batch), not Einsums (138 for mpvit_tiny: 92 dense + 2·23).
+    kernels = {k: a for k, a in flax.traverse_util.flatten_dict(variables["params"]).items() if k[-1] == "kernel"}
+    dense = [k for k, a in kernels.items() if a.ndim == 2]
+    attentions = [k for k in dense if k[-2] == "qkv"]
+    assert "Einsum" not in ops and ops["MatMul"] == len(dense) + 2 * len(attentions) > 0, ops
     rng = np.random.default_rng(7)
     image = rng.uniform(0, 1, (BATCH, 3, H, W)).astype(np.float32)
-    ref = np.asarray(depth_forward()(DepthNet(), variables, image.transpose(0, 2, 3, 1))).transpose(0, 3, 1, 2)
+    model = DepthNet(encoder=ENCODER)
+    ref = np.asarray(depth_forward()(model, variables, image.transpose(0, 2, 3, 1))).transpose(0, 3, 1, 2)
     depth = bx_onnx.run_onnx(path, image)
     assert bx_onnx.relative_error(depth, ref)["max_rel"] <= 1e-4
     # The batch really is free: 3 images at once equal 3 single-image runs.
@@ -228,6 +234,14 @@ class _Block(nn.Module):
         return jax.nn.elu(x + f)
 
 
+def _perturbed(net: nn.Module, x: np.ndarray, noise) -> dict:
+    """`net`'s variables plus `noise(rng, shape)` (non-trivial BatchNorm statistics too). Jitted
+    init and numpy noise: eager calls compile every op for every new shape."""
+    rng = np.random.default_rng(1)
+    variables = jax.jit(net.init)(jax.random.PRNGKey(0), jnp.asarray(x))
+    return jax.tree.map(lambda a: np.asarray(a + noise(rng, a.shape), np.float32), variables)
+
+
 def _with_layout_noise(model: onnx.ModelProto) -> onnx.ModelProto:
     """A copy with an NCHW → NHWC → NCHW Transpose pair after every Conv: the layout noise that
     jax2onnx leaves around DepthNet's convs (its own passes clean a graph this small)."""
@@ -251,8 +265,7 @@ def _with_layout_noise(model: onnx.ModelProto) -> onnx.ModelProto:
 def test_graph_passes_are_exact_and_remove_layout_noise():
     net = _Block()
     x = np.random.default_rng(0).uniform(size=(2, 16, 24, 3)).astype(np.float32)
-    variables = net.init(jax.random.PRNGKey(0), jnp.asarray(x))
-    variables = jax.tree.map(lambda a: a + 0.2 * jax.random.uniform(jax.random.PRNGKey(1), a.shape), variables)
+    variables = _perturbed(net, x, lambda rng, shape: 0.2 * rng.uniform(size=shape))
     fn = lambda img: jnp.transpose(net.apply(variables, jnp.transpose(img, (0, 2, 3, 1))), (0, 3, 1, 2))
     image = x.transpose(0, 3, 1, 2)
     raw = _with_layout_noise(bx_onnx.trace_onnx(fn, image.shape, optimize=False))
@@ -306,8 +319,7 @@ class _Patterns(nn.Module):
 def test_upsample_pad_layernorm_gelu_softmax_rewrites_are_exact():
     net = _Patterns()
     x = np.random.default_rng(2).standard_normal((1, 6, 8, 4)).astype(np.float32)
-    variables = net.init(jax.random.PRNGKey(0), jnp.asarray(x))
-    variables = jax.tree.map(lambda a: a + 0.3 * jax.random.normal(jax.random.PRNGKey(3), a.shape), variables)
+    variables = _perturbed(net, x, lambda rng, shape: 0.3 * rng.standard_normal(shape))
     fn = lambda img: jnp.transpose(net.apply(variables, jnp.transpose(img, (0, 2, 3, 1))), (0, 3, 1, 2))
     image = x.transpose(0, 3, 1, 2)
     raw = bx_onnx.trace_onnx(fn, image.shape, optimize=False)

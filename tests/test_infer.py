@@ -23,9 +23,13 @@ from borejax.models import DepthNet
 
 H, W = 64, 96  # network size used by the tests (multiples of 32)
 BATCH = 2
+# These tests check the plumbing around the network (checkpoints, resizing, batching, outputs),
+# so they use the reduced encoder, which traces and compiles in seconds; the published encoders'
+# outputs are checked against the official code in tests/test_models.py and tests/test_export.py.
+ENCODER = "mpvit_micro"
 
 
-def random_depthnet_variables(seed: int = 0, encoder: str = "mpvit_tiny") -> dict:
+def random_depthnet_variables(seed: int = 0, encoder: str = ENCODER) -> dict:
     """DepthNet variables with random values, without compiling `init` (shapes from eval_shape).
 
     BatchNorm statistics are randomised too, so that normalisation is not the identity."""
@@ -45,7 +49,7 @@ def random_depthnet_variables(seed: int = 0, encoder: str = "mpvit_tiny") -> dic
 
 
 def make_checkpoint(directory: pathlib.Path, seed: int = 0) -> pathlib.Path:
-    checkpoint.save_variables(directory, random_depthnet_variables(seed), {"model": "depthnet", "encoder": "mpvit_tiny"})
+    checkpoint.save_variables(directory, random_depthnet_variables(seed), {"model": "depthnet", "encoder": ENCODER})
     return directory
 
 
@@ -106,7 +110,7 @@ def test_depth_matches_direct_forward(setup, folder_run):
     img = cv2.imread(str(setup["imgs"] / "im0.png"))[:, :, ::-1]
     net_in = transforms.resize(img, H, W).astype(np.float32)[None] / 255.0
     net_in = np.concatenate([net_in, np.zeros_like(net_in)])
-    depth = np.asarray(infer.depth_forward()(DepthNet(), variables, net_in))[0, ..., 0]
+    depth = np.asarray(infer.depth_forward()(DepthNet(encoder=ENCODER), variables, net_in))[0, ..., 0]
     h, w = setup["sizes"][0]
     expected = cv2.resize(depth, (w, h), interpolation=cv2.INTER_LINEAR)
     np.testing.assert_allclose(np.load(folder_run / "im0_depth.npy"), expected, rtol=1e-5)
@@ -238,7 +242,7 @@ def test_bad_inputs_name_the_problem_and_write_nothing(setup, tmp_path, capsys):
     bad = tmp_path / "bad"
     v = random_depthnet_variables()
     v["params"]["decoder"].pop(sorted(v["params"]["decoder"])[0])
-    checkpoint.save_variables(bad, v, {"model": "depthnet", "encoder": "mpvit_tiny"})
+    checkpoint.save_variables(bad, v, {"model": "depthnet", "encoder": ENCODER})
     assert "do not fit" in _fails(capsys, "--checkpoint", bad, "--input", imgs, "--output", out, *size)
     # An unreadable image inside a folder: named, and no partial output.
     broken = tmp_path / "broken"

@@ -18,7 +18,8 @@ NHWC = ("NHWC", "HWIO", "NHWC")
 
 
 def _normal(key, shape, scale=1.0):
-    return scale * jax.random.normal(jax.random.PRNGKey(key), shape, jnp.float32)
+    # numpy, not jax.random: an eager jax.random call compiles per shape (40 s at collection).
+    return jnp.asarray(scale * np.random.default_rng(key).standard_normal(shape), jnp.float32)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -92,9 +93,21 @@ CASES = [
 ]
 
 
+def _op_name(case):
+    return case.id.split("-")[0]
+
+
+# Eager calls dispatch op by op, compiling every primitive of the fast kernel for each new shape
+# (a 7x7 shifted sum: 49 slices and their transposes), so each op with a kernel of its own runs
+# eagerly in its first case, and every case under jit, with and without a fused producer. The two
+# compositions (their CPU bodies call depthwise and pointwise) run under jit only.
+COMPOSED = {"expand_pointwise", "split_depthwise"}
+EAGER = {next(c.id for c in CASES if _op_name(c) == name) for name in set(map(_op_name, CASES)) - COMPOSED}
+
+
 def test_every_op_has_cases():
     fields = {f.name for f in dataclasses.fields(ops.Ops)} - {"name"}
-    assert {c.id.split("-")[0] for c in CASES} == fields
+    assert {_op_name(c) for c in CASES} == fields and {i.split("-")[0] for i in EAGER} == fields - COMPOSED
 
 
 def _loss(f, weights):
@@ -113,9 +126,10 @@ def _assert_trees_close(a, b, tol):
 
 @pytest.mark.parametrize("case", CASES, ids=[c.id for c in CASES])
 def test_fast_op_matches_reference(case):
-    """Shapes and dtypes, values and gradients of every argument: eagerly, and under jit with a
-    fused element-wise producer feeding the op (the case that hid the max-pool bug) and a consumer
-    after it."""
+    """Shapes and dtypes, values and gradients of every argument: under jit with the op first
+    (its inputs the program's parameters), eagerly for each op's first case (`EAGER`), and under
+    jit with a fused element-wise producer feeding the op (the case that hid the max-pool bug);
+    a consumer after it each time."""
     fast, ref = case.call(CPU), case.call(PLAIN)
     shapes = jax.eval_shape(ref, *case.args)
     assert jax.tree.map(lambda a: (a.shape, a.dtype), jax.eval_shape(fast, *case.args)) == \
@@ -124,10 +138,11 @@ def test_fast_op_matches_reference(case):
     weights = [_normal(9, a.shape) for a in jax.tree.leaves(shapes)]
     argnums = tuple(range(len(case.args)))
 
-    # eagerly
-    _assert_trees_close(fast(*case.args), ref(*case.args), 1e-5)
-    _assert_trees_close(jax.grad(_loss(fast, weights), argnums)(*case.args),
-                        jax.grad(_loss(ref, weights), argnums)(*case.args), 2e-5)
+    # the op first in the program; and eagerly
+    for wrap in (jax.jit,) + ((lambda f: f,) if case.id in EAGER else ()):
+        _assert_trees_close(wrap(fast)(*case.args), wrap(ref)(*case.args), 1e-5)
+        _assert_trees_close(wrap(jax.grad(_loss(fast, weights), argnums))(*case.args),
+                            wrap(jax.grad(_loss(ref, weights), argnums))(*case.args), 2e-5)
 
     # under jit, with relu(2x + 0.5) computed inside the same program (it has exact ties at 0)
     def fused(f):
