@@ -100,9 +100,16 @@ def _op_name(case):
 # Eager calls dispatch op by op, compiling every primitive of the fast kernel for each new shape
 # (a 7x7 shifted sum: 49 slices and their transposes), so each op with a kernel of its own runs
 # eagerly in its first case, and every case under jit, with and without a fused producer. The two
-# compositions (their CPU bodies call depthwise and pointwise) run under jit only.
+# compositions (their CPU bodies call depthwise and pointwise) run under jit only. Each op's first
+# case is in the fast tier (`-m "not slow"`), its other shapes in the slow one.
 COMPOSED = {"expand_pointwise", "split_depthwise"}
-EAGER = {next(c.id for c in CASES if _op_name(c) == name) for name in set(map(_op_name, CASES)) - COMPOSED}
+FIRST = {next(c.id for c in CASES if _op_name(c) == name) for name in set(map(_op_name, CASES))}
+EAGER = {i for i in FIRST if i.split("-")[0] not in COMPOSED}
+
+
+def _first_fast(cases):
+    """pytest params: each op's first case in the fast tier, its other shapes in the slow one."""
+    return [pytest.param(c, id=c.id, marks=() if c.id in FIRST else pytest.mark.slow) for c in cases]
 
 
 def test_every_op_has_cases():
@@ -124,7 +131,7 @@ def _assert_trees_close(a, b, tol):
         np.testing.assert_allclose(x, y, rtol=1e-5, atol=tol * max(1.0, float(jnp.max(jnp.abs(y)))))
 
 
-@pytest.mark.parametrize("case", CASES, ids=[c.id for c in CASES])
+@pytest.mark.parametrize("case", _first_fast(CASES))
 def test_fast_op_matches_reference(case):
     """Shapes and dtypes, values and gradients of every argument: under jit with the op first
     (its inputs the program's parameters), eagerly for each op's first case (`EAGER`), and under
@@ -138,11 +145,14 @@ def test_fast_op_matches_reference(case):
     weights = [_normal(9, a.shape) for a in jax.tree.leaves(shapes)]
     argnums = tuple(range(len(case.args)))
 
-    # the op first in the program; and eagerly
+    def value_and_grads(f):
+        return lambda *args: (f(*args), jax.grad(_loss(f, weights), argnums)(*args))
+
+    # the op first in the program (values and gradients in one: no producer to fuse); and eagerly
     for wrap in (jax.jit,) + ((lambda f: f,) if case.id in EAGER else ()):
-        _assert_trees_close(wrap(fast)(*case.args), wrap(ref)(*case.args), 1e-5)
-        _assert_trees_close(wrap(jax.grad(_loss(fast, weights), argnums))(*case.args),
-                            wrap(jax.grad(_loss(ref, weights), argnums))(*case.args), 2e-5)
+        (y_fast, g_fast), (y_ref, g_ref) = (wrap(value_and_grads(f))(*case.args) for f in (fast, ref))
+        _assert_trees_close(y_fast, y_ref, 1e-5)
+        _assert_trees_close(g_fast, g_ref, 2e-5)
 
     # under jit, with relu(2x + 0.5) computed inside the same program (it has exact ties at 0)
     def fused(f):
@@ -162,8 +172,9 @@ def test_fast_op_matches_reference(case):
 _DISTINCT = jnp.asarray(np.random.default_rng(6).permutation(3 * 4 * 6 * 5).reshape(3, 4, 6, 5) * 0.05, jnp.float32)
 
 
-@pytest.mark.parametrize("case", [c for c in CASES if not c.id.startswith("max_pool")]
-                         + [Case("max_pool-distinct", lambda o: o.max_pool, (_DISTINCT,))], ids=lambda c: c.id)
+@pytest.mark.parametrize("case", _first_fast([c for c in CASES if not c.id.startswith("max_pool")])
+                         + [pytest.param(Case("max_pool-distinct", lambda o: o.max_pool, (_DISTINCT,)),
+                                         id="max_pool-distinct")])
 def test_gradients_numerically(case):
     """Both op sets' gradients against finite differences (float32: loose tolerances)."""
     for op_set in (PLAIN, CPU):
@@ -274,9 +285,11 @@ def test_batch_norm_train_matches_flax(shape):
                                jax.grad(stats_loss(by_formula))(x), rtol=1e-5, atol=1e-5)
 
 
-@pytest.mark.parametrize("kernel,stride,mult,size", [(3, 1, 1, (12, 10)), (3, 2, 1, (12, 10)), (3, 2, 1, (11, 9)),
-                                                     (7, 1, 1, (12, 10)), (5, 2, 1, (9, 12)), (3, 1, 2, (12, 10)),
-                                                     (3, 1, 2, (6, 13))])
+# the fast tier: multiplier 1 and 2 at stride 1; the other strides, windows and widths are slow
+@pytest.mark.parametrize("kernel,stride,mult,size", [(3, 1, 1, (12, 10))] + [
+    pytest.param(*p, marks=pytest.mark.slow) for p in [(3, 2, 1, (12, 10)), (3, 2, 1, (11, 9)), (7, 1, 1, (12, 10)),
+                                                       (5, 2, 1, (9, 12))]] + [(3, 1, 2, (12, 10))] + [
+    pytest.param(3, 1, 2, (6, 13), marks=pytest.mark.slow)])
 def test_depthwise_impls_agree(kernel, stride, mult, size):
     """The shifted sum and its hand-written VJP (kernel and bias) against XLA's grouped conv
     and its autodiff. Output widths 10, 5, 6 and 13 cover the gradients' column groups of 5,
