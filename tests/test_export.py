@@ -168,8 +168,8 @@ def test_dynamic_batch_export_matches_jax(dynamic_export):
     variables, _ = checkpoint.load_variables(ckpt)
     # and the tokens' dense layers and each factorised attention's two products are MatMuls
     # (broadcast over the symbolic batch), not Einsums (138 for mpvit_tiny: 92 dense + 2·23).
-    kernels = {k: a for k, a in flax.traverse_util.flatten_dict(variables["params"]).items() if k[-1] == "kernel"}
-    dense = [k for k, a in kernels.items() if a.ndim == 2]
+    dense = [k for k, a in flax.traverse_util.flatten_dict(variables["params"]).items()
+             if k[-1] == "kernel" and a.ndim == 2]
     attentions = [k for k in dense if k[-2] == "qkv"]
     assert "Einsum" not in ops and ops["MatMul"] == len(dense) + 2 * len(attentions) > 0, ops
     rng = np.random.default_rng(7)

@@ -93,8 +93,8 @@ CASES = [
 ]
 
 
-def _op_name(case):
-    return case.id.split("-")[0]
+def _op_name(case_id: str) -> str:
+    return case_id.split("-")[0]
 
 
 # Eager calls dispatch op by op, compiling every primitive of the fast kernel for each new shape
@@ -103,8 +103,8 @@ def _op_name(case):
 # compositions (their CPU bodies call depthwise and pointwise) run under jit only. Each op's first
 # case is in the fast tier (`-m "not slow"`), its other shapes in the slow one.
 COMPOSED = {"expand_pointwise", "split_depthwise"}
-FIRST = {next(c.id for c in CASES if _op_name(c) == name) for name in set(map(_op_name, CASES))}
-EAGER = {i for i in FIRST if i.split("-")[0] not in COMPOSED}
+FIRST = {next(c.id for c in CASES if _op_name(c.id) == name) for name in {_op_name(c.id) for c in CASES}}
+EAGER = {i for i in FIRST if _op_name(i) not in COMPOSED}
 
 
 def _first_fast(cases):
@@ -114,7 +114,7 @@ def _first_fast(cases):
 
 def test_every_op_has_cases():
     fields = {f.name for f in dataclasses.fields(ops.Ops)} - {"name"}
-    assert {_op_name(c) for c in CASES} == fields and {i.split("-")[0] for i in EAGER} == fields - COMPOSED
+    assert {_op_name(c.id) for c in CASES} == fields and set(map(_op_name, EAGER)) == fields - COMPOSED
 
 
 def _loss(f, weights):
@@ -285,11 +285,15 @@ def test_batch_norm_train_matches_flax(shape):
                                jax.grad(stats_loss(by_formula))(x), rtol=1e-5, atol=1e-5)
 
 
+def _slow(*values):
+    return pytest.param(*values, marks=pytest.mark.slow)
+
+
 # the fast tier: multiplier 1 and 2 at stride 1; the other strides, windows and widths are slow
-@pytest.mark.parametrize("kernel,stride,mult,size", [(3, 1, 1, (12, 10))] + [
-    pytest.param(*p, marks=pytest.mark.slow) for p in [(3, 2, 1, (12, 10)), (3, 2, 1, (11, 9)), (7, 1, 1, (12, 10)),
-                                                       (5, 2, 1, (9, 12))]] + [(3, 1, 2, (12, 10))] + [
-    pytest.param(3, 1, 2, (6, 13), marks=pytest.mark.slow)])
+@pytest.mark.parametrize("kernel,stride,mult,size", [(3, 1, 1, (12, 10)), _slow(3, 2, 1, (12, 10)),
+                                                     _slow(3, 2, 1, (11, 9)), _slow(7, 1, 1, (12, 10)),
+                                                     _slow(5, 2, 1, (9, 12)), (3, 1, 2, (12, 10)),
+                                                     _slow(3, 1, 2, (6, 13))])
 def test_depthwise_impls_agree(kernel, stride, mult, size):
     """The shifted sum and its hand-written VJP (kernel and bias) against XLA's grouped conv
     and its autodiff. Output widths 10, 5, 6 and 13 cover the gradients' column groups of 5,
