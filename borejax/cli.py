@@ -18,8 +18,8 @@ def _run(module: str, *, allocator: bool = False, cache: bool = False) -> int:
 
 
 def train() -> int:
-    """borejax-train: python -m borejax.train (its main keeps the compilation cache itself)."""
-    return _run("borejax.train", allocator=True)
+    """borejax-train: python -m borejax.train."""
+    return _run("borejax.train", allocator=True, cache=True)
 
 
 def infer() -> int:

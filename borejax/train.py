@@ -22,7 +22,7 @@ from __future__ import annotations
 if __name__ == "__main__":  # first, before JAX loads: the loader, glibc and XLA read their settings at start-up
     from borejax import runtime
 
-    runtime.program_defaults(allocator=True)
+    runtime.program_defaults(allocator=True, cache=True)
 
 import dataclasses
 import json
@@ -434,7 +434,6 @@ def main(argv=None) -> int:
     if parsed is None:  # --help
         return 0
     config, workdir = parsed
-    runtime.enable_compilation_cache()
     maybe_initialize_distributed()
     try:
         results = train_and_evaluate(config, workdir)

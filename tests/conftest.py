@@ -1,7 +1,19 @@
-"""Shared test fixtures: the golden reference files live in ../shared/golden beside the checkout."""
+"""Shared test fixtures and the suite's settings.
 
+- One JAX compilation cache for a suite run, `.test-cache/jax` in the checkout: the xdist workers
+  and every subprocess a test starts (which inherit the environment) read and write it, so each
+  program compiles once per suite run; a fresh clone (CI) starts cold. `JAX_COMPILATION_CACHE_DIR`
+  set by the developer wins.
+- Every test module is an xdist group (`--dist loadgroup`), so its module fixtures are built once;
+  tests marked with a group of their own (tests/marks.py) keep it. Groups holding slow tests are
+  handed out first: they are the long ones, and started last they would leave a worker idle.
+- The golden reference files live in ../shared/golden beside the checkout.
+"""
+
+import fcntl
 import os
 import pathlib
+import shutil
 import sys
 
 import numpy as np
@@ -9,11 +21,17 @@ import pytest
 
 from borejax import runtime
 
+REPO = pathlib.Path(__file__).resolve().parents[1]
+JAX_CACHE = REPO / ".test-cache" / "jax"
+
+# Before any test imports JAX (JAX reads the variable when it loads); subprocesses inherit it.
+os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", str(JAX_CACHE))
+pathlib.Path(os.environ["JAX_COMPILATION_CACHE_DIR"]).mkdir(parents=True, exist_ok=True)
 # pytest is a program: it takes borejax's XLA:CPU flags as the CLIs do (before any test starts
 # JAX), so compiled tests run as the programs do. Quietly: they are the same every run.
 runtime.program_defaults(say=lambda line: None)
 # tools/benchlib (the bench sections and the PyTorch reference, benchlib.torchref) for the tests.
-sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / "tools"))
+sys.path.insert(0, str(REPO / "tools"))
 
 # The `python -m borejax.train` runs in these tests are tiny and compile-bound, and compile slower
 # under jemalloc (BENCHMARKS.md), so they keep glibc malloc. The
@@ -37,3 +55,92 @@ def load_golden(name: str) -> dict:
 @pytest.fixture(scope="session")
 def golden():
     return load_golden
+
+
+# ---------------------------------------------------------------------------------------------
+# xdist: a group per module, long groups first
+
+
+def _group(item: pytest.Item) -> str:
+    marks = [m.args[0] for m in item.iter_markers("xdist_group")]
+    return marks[0] if marks else item.module.__name__
+
+
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        if item.get_closest_marker("xdist_group") is None:
+            item.add_marker(pytest.mark.xdist_group(item.module.__name__))
+    slow_groups = {_group(item) for item in items if item.get_closest_marker("slow")}
+    # A stable sort: each group's tests stay together and in their order.
+    items.sort(key=lambda item: _group(item) not in slow_groups)
+
+
+# ---------------------------------------------------------------------------------------------
+# made once per suite run, shared by the workers
+
+
+def run_dir(tmp_path_factory) -> pathlib.Path:
+    """A folder of this suite run that every xdist worker sees (each worker's basetemp lies in it)."""
+    base = tmp_path_factory.getbasetemp()
+    return base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base
+
+
+def made_once(tmp_path_factory, name: str, make) -> pathlib.Path:
+    """`run_dir/name`, made by `make(folder)` in the first worker that asks, under a lock; the
+    others wait for it. A folder is moved into place only once `make` returned."""
+    root = run_dir(tmp_path_factory)
+    target = root / name
+    with open(root / f".{name}.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if not target.exists():
+            partial = root / f".{name}.partial"
+            shutil.rmtree(partial, ignore_errors=True)
+            partial.mkdir()
+            make(partial)
+            partial.rename(target)
+    return target
+
+
+@pytest.fixture(scope="session", autouse=True)
+def _datasets(tmp_path_factory):
+    """The synthetic datasets that training runs render (`BOREJAX_DATA`, and the smoke config's
+    beside it) live in the suite run's folder: rendered once per run, shared by the workers and
+    the subprocesses, never in the user's ~/.cache."""
+    os.environ["BOREJAX_DATA"] = str(run_dir(tmp_path_factory) / "synthetic")
+
+
+@pytest.fixture(scope="session")
+def smoke_root(_datasets) -> pathlib.Path:
+    """configs/smoke.py's synthetic set: what `python -m borejax.train --config smoke` trains on."""
+    from borejax import config_cli, train_data
+
+    return train_data.dataset_root(config_cli.load_config_file("smoke"))
+
+
+@pytest.fixture(scope="session")
+def micro_checkpoint(tmp_path_factory) -> pathlib.Path:
+    """A DepthNet checkpoint with random weights on the reduced encoder (tests.test_infer's recipe,
+    seed 0), for the tests of the plumbing around the network."""
+    from tests.test_infer import make_checkpoint
+
+    return made_once(tmp_path_factory, "micro_ckpt", lambda d: make_checkpoint(d / "ckpt")) / "ckpt"
+
+
+@pytest.fixture(scope="session")
+def golden_depthnet(golden) -> tuple[dict, dict]:
+    """The official DepthNet fixture (256x320) and its weights as borejax variables."""
+    from borejax import convert
+
+    data = golden("depthnet_tiny_256x320.npz")
+    sd = {k[len("state_dict/"):]: v for k, v in data.items() if k.startswith("state_dict/")}
+    return data, convert.from_torch(sd, "depthnet")
+
+
+@pytest.fixture(scope="session")
+def golden_posenet(golden) -> tuple[dict, dict]:
+    """The official PoseNet fixture (256x320) and its weights as borejax variables."""
+    from borejax import convert
+
+    data = golden("posenet_r18_256x320.npz")
+    sd = {k[len("state_dict/"):]: v for k, v in data.items() if k.startswith("state_dict/")}
+    return data, convert.from_torch(sd, "posenet")

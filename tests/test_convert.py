@@ -1,8 +1,11 @@
 """borejax.convert and tools/convert_checkpoint.py: rules, errors, file formats, CLI round trips."""
 
+import contextlib
+import io
 import pathlib
 import subprocess
 import sys
+import types
 
 import jax
 import numpy as np
@@ -24,28 +27,45 @@ def trees_equal(a, b):
         np.array_equal(x, y) for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)))
 
 
-def run_cli(*args):
+def run_script(*args):
+    """tools/convert_checkpoint.py as a user runs it: one test keeps this, the script's smoke test."""
     return subprocess.run([sys.executable, str(CLI), *map(str, args)], capture_output=True, text=True, cwd=ROOT)
 
 
-@pytest.fixture(scope="module")
-def depth_sd(golden):
-    return state_dict_of(golden("depthnet_tiny_256x320.npz"))
+def run_cli(*args):
+    """The script's main in-process, with the exit status and stderr that the script would give."""
+    from borejax.tools import convert_checkpoint
+
+    err = io.StringIO()
+    with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
+        try:
+            code = convert_checkpoint.main([str(a) for a in args])
+        except SystemExit as exc:  # as the interpreter reports it: a message goes to stderr, status 1
+            code = exc.code
+            if isinstance(code, str):
+                print(code, file=err)
+                code = 1
+    return types.SimpleNamespace(returncode=code or 0, stderr=err.getvalue())
 
 
 @pytest.fixture(scope="module")
-def pose_sd(golden):
-    return state_dict_of(golden("posenet_r18_256x320.npz"))
+def depth_sd(golden_depthnet):
+    return state_dict_of(golden_depthnet[0])
 
 
 @pytest.fixture(scope="module")
-def depth_vars(depth_sd):
-    return convert.from_torch(depth_sd, "depthnet")
+def pose_sd(golden_posenet):
+    return state_dict_of(golden_posenet[0])
 
 
 @pytest.fixture(scope="module")
-def pose_vars(pose_sd):
-    return convert.from_torch(pose_sd, "posenet")
+def depth_vars(golden_depthnet):
+    return golden_depthnet[1]
+
+
+@pytest.fixture(scope="module")
+def pose_vars(golden_posenet):
+    return golden_posenet[1]
 
 
 # --- rules and errors --------------------------------------------------------------------------
@@ -177,7 +197,7 @@ def test_cli_npz_round_trip(tmp_path, depth_sd, depth_vars, apply_small):
     npz = tmp_path / "depthnet.npz"  # the golden layout: `state_dict/<key>` beside other arrays
     np.savez(npz, input=np.zeros((1, 3, 64, 64), np.float32), **{f"state_dict/{k}": v for k, v in depth_sd.items()})
     out = tmp_path / "ckpt"
-    result = run_cli("--input", npz, "--output", out)
+    result = run_script("--input", npz, "--output", out)
     assert result.returncode == 0, result.stderr
     variables, metadata = checkpoint.load_variables(out)
     assert metadata["model"] == "depthnet" and metadata["encoder"] == "mpvit_tiny"

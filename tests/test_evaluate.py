@@ -13,11 +13,11 @@ from borejax import evaluate, metrics
 from borejax.data import pipeline
 from borejax.models import DepthNet
 from borejax.infer import depth_forward
-from tests.test_infer import BATCH, ENCODER, H, W, _rgb, make_checkpoint, random_depthnet_variables
+from tests.test_infer import BATCH, ENCODER, H, W, _rgb, random_depthnet_variables
 
 
 @pytest.fixture(scope="module")
-def data(tmp_path_factory):
+def data(tmp_path_factory, micro_checkpoint):
     """testing/color + testing/depth (NYU png convention, /5000), 3 images of 60x90 (3 = 2 + 1)."""
     root = tmp_path_factory.mktemp("evalset")
     (root / "testing" / "color").mkdir(parents=True)
@@ -28,8 +28,7 @@ def data(tmp_path_factory):
         depth = 1.0 + 3.0 * (x > 30 + 10 * k) + 0.01 * y  # a step: boundaries for DBE
         depth[:3, :3] = 0  # invalid pixels
         cv2.imwrite(str(root / "testing" / "depth" / f"{k:03d}.png"), np.round(depth * 5000).astype(np.uint16))
-    ckpt = make_checkpoint(root / "ckpt", seed=5)
-    return root, ckpt
+    return root, micro_checkpoint
 
 
 def _batches(root):
@@ -38,7 +37,7 @@ def _batches(root):
 
 def test_library_matches_metrics_module(data):
     root, _ = data
-    variables = random_depthnet_variables(seed=5)
+    variables = random_depthnet_variables(seed=0)
     model = DepthNet(encoder=ENCODER)
     res = evaluate.evaluate_depth(variables, model, _batches(root), "folder", max_depth=10.0)
     assert res["num_images"] == 3 and res["edge_source"] == "Canny on GT depth"
@@ -67,7 +66,7 @@ def test_library_matches_metrics_module(data):
 
 def test_baseline_is_the_gt_median_everywhere(data):
     root, _ = data
-    variables = random_depthnet_variables(seed=5)
+    variables = random_depthnet_variables(seed=0)
     model = DepthNet(encoder=ENCODER)
     res = evaluate.evaluate_depth(variables, model, _batches(root), "folder", max_depth=10.0, dbe=False,
                                   baseline=True)
@@ -140,7 +139,7 @@ def test_default_size_is_the_checkpoints_training_size(data, tmp_path, capsys):
 
     root, _ = data
     ckpt = tmp_path / "trained"
-    checkpoint.save_variables(ckpt, random_depthnet_variables(seed=5),
+    checkpoint.save_variables(ckpt, random_depthnet_variables(seed=0),
                               {"model": "depthnet", "encoder": ENCODER, "height": H, "width": W})
     assert evaluate.main(["--checkpoint", str(ckpt), "--dataset", "folder", "--data-dir", str(root),
                           "--batch-size", str(BATCH), "--no-progress", "--no-dbe"]) == 0

@@ -25,18 +25,14 @@ from borejax.export import onnx as bx_onnx
 from borejax.infer import depth_forward
 from borejax.models import DepthNet
 from borejax.models.layers import IMAGENET_MEAN, IMAGENET_STD, ConvBN, batch_norm, conv, hardswish
-from tests.test_infer import BATCH, ENCODER, H, W, make_checkpoint
+from tests.marks import slow
+from tests.test_infer import BATCH, ENCODER, H, W
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
-# A module fixture is built once per xdist worker: the tests of one export stay on one worker
-# (pyproject's --dist loadgroup), else a second worker exports the network again. A whole
-# DepthNet export (trace, clean-up, parity run): the slow tier; the small graphs below keep the
-# export module in the fast one.
-def GOLDEN_GROUP(test):  # noqa: N802 (a decorator named as the group marks beside it)
-    return pytest.mark.slow(pytest.mark.xdist_group("export_golden")(test))
-# The dynamic-batch export (a second full trace, with fp16) is in the slow tier.
-def DYNAMIC_GROUP(test):  # noqa: N802 (a decorator named as the group marks beside it)
-    return pytest.mark.slow(pytest.mark.xdist_group("export_dynamic")(test))
+# Each whole DepthNet export (trace, clean-up, parity run) is in the slow tier, a group of its
+# own so that the two run on two workers; the small graphs below keep the module in the fast one.
+GOLDEN_GROUP = slow("export_golden")
+DYNAMIC_GROUP = slow("export_dynamic")
 
 
 def _export_cli():
@@ -139,9 +135,9 @@ def test_static_export_is_opset17_trt_parseable_and_self_contained(golden_export
 
 
 @pytest.fixture(scope="module")
-def dynamic_export(tmp_path_factory):
+def dynamic_export(tmp_path_factory, micro_checkpoint):
     root = tmp_path_factory.mktemp("export")
-    ckpt = make_checkpoint(root / "ckpt", seed=3)
+    ckpt = micro_checkpoint
     out = root / "depthnet_dyn.onnx"
     rep = root / "report.json"
     rc = _export_cli()(["--checkpoint", str(ckpt), "--height", str(H), "--width", str(W), "--output", str(out),

@@ -61,9 +61,9 @@ def _rgb(h: int, w: int, seed: int) -> np.ndarray:
 
 
 @pytest.fixture(scope="module")
-def setup(tmp_path_factory):
+def setup(tmp_path_factory, micro_checkpoint):
     root = tmp_path_factory.mktemp("infer")
-    ckpt = make_checkpoint(root / "ckpt")
+    ckpt = micro_checkpoint
     imgs = root / "imgs"
     imgs.mkdir()
     # Three images of different sizes (none at network size): exercises resize there and back,
@@ -283,7 +283,7 @@ def test_command_line_keeps_the_compiled_forward_in_the_cache(setup, tmp_path):
     """`python -m borejax.infer` stores its compiled forward in BOREJAX_JAX_CACHE; run again, it
     loads it (the cache unchanged) and writes the same depth."""
     cache = tmp_path / "cache"
-    env = {**os.environ, "BOREJAX_JAX_CACHE": str(cache),
+    env = {**{k: v for k, v in os.environ.items() if k != "JAX_COMPILATION_CACHE_DIR"}, "BOREJAX_JAX_CACHE": str(cache),
            "PYTHONPATH": str(pathlib.Path(__file__).resolve().parents[1]) + os.pathsep + os.environ.get("PYTHONPATH", "")}
 
     def run(out: pathlib.Path) -> bytes:

@@ -26,6 +26,7 @@ import pytest
 from jax.test_util import check_grads
 
 from borejax import losses as L
+from tests.marks import group
 
 
 def nhwc(a):
@@ -454,7 +455,7 @@ def _total_value_and_grad(weights):
 
 # The jitted total loss is compiled once per xdist worker: its tests stay on one worker
 # (pyproject's --dist loadgroup), else a second worker compiles it again.
-TOTAL_GROUP = pytest.mark.xdist_group("losses_total")
+TOTAL_GROUP = group("losses_total")
 
 
 @pytest.fixture(scope="module")

@@ -8,7 +8,6 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from borejax import convert
 from borejax.models import (
     ENCODER_CONFIGS,
     DepthNet,
@@ -21,11 +20,12 @@ from borejax.models import (
 )
 from borejax.models import layers
 from borejax.models.posenet import PoseDecoder, ResnetEncoder
+from tests.marks import group
 
-# A module fixture is built once per xdist worker: the tests sharing a compiled run stay on one
-# worker (pyproject's --dist loadgroup), else a second worker compiles it again.
-GOLDEN_RUN_GROUP = pytest.mark.xdist_group("models_golden_depthnet")
-SMALL_RUN_GROUP = pytest.mark.xdist_group("models_small_depthnet")
+# Two groups beside the module's own, each sharing one compiled run: three work units for the
+# two workers.
+GOLDEN_RUN_GROUP = group("models_golden_depthnet")
+SMALL_RUN_GROUP = group("models_small_depthnet")
 UNUSED_DECODER_PARAMS = 284_904  # decoder.globalattentions.4: built by the official code, never used
 
 
@@ -42,21 +42,17 @@ def n_params(variables):
     return sum(int(np.prod(x.shape)) for x in jax.tree.leaves(variables["params"]))
 
 
-def state_dict_of(data):
-    return {k[len("state_dict/"):]: v for k, v in data.items() if k.startswith("state_dict/")}
-
-
 # --- DepthNet parity ---------------------------------------------------------------------------
 
 
 @pytest.fixture(scope="module")
-def depth_golden(golden):
-    return golden("depthnet_tiny_256x320.npz")
+def depth_golden(golden_depthnet):
+    return golden_depthnet[0]
 
 
 @pytest.fixture(scope="module")
-def depth_vars(depth_golden):
-    return convert.from_torch(state_dict_of(depth_golden), "depthnet")
+def depth_vars(golden_depthnet):
+    return golden_depthnet[1]
 
 
 @pytest.fixture(scope="module")
@@ -105,13 +101,13 @@ def test_depthnet_parameter_count(depth_golden, depth_vars):
 
 
 @pytest.fixture(scope="module")
-def pose_golden(golden):
-    return golden("posenet_r18_256x320.npz")
+def pose_golden(golden_posenet):
+    return golden_posenet[0]
 
 
 @pytest.fixture(scope="module")
-def pose_vars(pose_golden):
-    return convert.from_torch(state_dict_of(pose_golden), "posenet")
+def pose_vars(golden_posenet):
+    return golden_posenet[1]
 
 
 def test_posenet_parity(pose_golden, pose_vars):

@@ -20,21 +20,15 @@ from onnx import TensorProto, helper, numpy_helper
 
 from borejax.export import onnx as bx_onnx
 from borejax.export import quantize
+from tests.marks import slow
 
 SIZE = (64, 96)
 
 
-def _tiny_root(path: pathlib.Path) -> pathlib.Path:
-    from borejax.data import synthetic
-
-    cfg = synthetic.SyntheticConfig(scenes=2, val_scenes=1, test_scenes=1, frames=8, test_frames=2,
-                                    height=SIZE[0], width=SIZE[1])
-    return synthetic.generate(path, cfg, workers=1, progress=False)
-
-
 @pytest.fixture(scope="module")
-def tiny_root(tmp_path_factory):
-    return _tiny_root(tmp_path_factory.mktemp("quant_data") / "synthetic")
+def tiny_root(smoke_root):
+    """The smoke config's synthetic set (64x96), which the trained checkpoint below trains on."""
+    return smoke_root
 
 
 # ---------------------------------------------------------------------------------------------
@@ -264,20 +258,17 @@ REPO = pathlib.Path(__file__).resolve().parents[1]
 
 
 @pytest.fixture(scope="module")
-def trained_checkpoint(tmp_path_factory):
-    """A DepthNet trained by the real trainer (configs/smoke.py, stage 1 alone, 100 steps: about
-    100 s on 2 cores). A supervised fit to these few frames' GT depth is no stand-in: it memorises
-    them, and the memorised network amplifies int8 noise (AbsRel 0.03-0.07 against float32, where
-    self-supervised weights give 0.004 here and the default run's 0.003-0.005)."""
+def trained_checkpoint(tmp_path_factory, smoke_root):
+    """A DepthNet trained by the real trainer (configs/smoke.py, stage 1 alone, 100 steps; the
+    smoke run's stage-1 program, so the suite compiles it once). A supervised fit to these few
+    frames' GT depth is no stand-in: it memorises them, and the memorised network amplifies int8
+    noise (AbsRel 0.03-0.07 against float32, where self-supervised weights stay far below the gate)."""
     from borejax import train
 
     base = tmp_path_factory.mktemp("quant_train")
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setenv("BOREJAX_DATA", str(base / "data"))
-        mp.setenv("BOREJAX_JAX_CACHE", str(base / "jax_cache"))
-        rc = train.main(["--config", str(REPO / "configs" / "smoke.py"), "--workdir", str(base / "run"),
-                         "--config.stage=stage1", "--config.stage1.epochs=1", "--config.stage1.steps_per_epoch=100",
-                         "--config.batch_size=4", "--config.log_every=50", "--config.checkpoint_every=1000"])
+    rc = train.main(["--config", str(REPO / "configs" / "smoke.py"), "--workdir", str(base / "run"),
+                     "--config.stage=stage1", "--config.stage1.epochs=1", "--config.stage1.steps_per_epoch=100",
+                     "--config.log_every=50", "--config.checkpoint_every=1000"])
     assert rc == 0
     records = [json.loads(line) for line in (base / "run" / "metrics.jsonl").read_text().splitlines()]
     constant = next(r["abs_rel"] for r in records if r["kind"] == "val_constant")
@@ -293,8 +284,7 @@ def _export(ckpt, out, *extra):
                              "--output", str(out), *extra])
 
 
-@pytest.mark.slow
-@pytest.mark.xdist_group("quantize")
+@slow()
 def test_int8_export_of_a_trained_model_passes_the_op_list_and_the_gate(trained_checkpoint, tiny_root, tmp_path):
     out = tmp_path / "depthnet.onnx"
     assert _export(trained_checkpoint, out, "--int8", "cpu", "--calibration", str(tiny_root),
@@ -327,8 +317,7 @@ def test_int8_export_of_a_trained_model_passes_the_op_list_and_the_gate(trained_
     assert quantize.accuracy(t, fp32, frames, level="basic")["vs_fp32"]["abs_rel"] <= 0.01
 
 
-@pytest.mark.slow
-@pytest.mark.xdist_group("quantize")
+@slow()
 def test_too_strict_int8_gate_refuses_to_write_and_says_why(trained_checkpoint, tiny_root, tmp_path, capsys):
     out_dir = tmp_path / "out"
     out_dir.mkdir()

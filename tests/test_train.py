@@ -15,27 +15,22 @@ import time
 import numpy as np
 import pytest
 
+from tests.marks import slow
 from tests.train_step_case import build_case
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 SMOKE = str(REPO / "configs" / "smoke.py")
 
 
-def _slow_group(name: str):
-    """Module-scoped fixtures are built once per xdist worker: the tests sharing the smoke run (or
-    the 4-device run) stay on one worker (pyproject's --dist loadgroup), else each worker trains it
-    again. They are whole training runs: the slow tier (`-m "not slow"` leaves them out)."""
-    return lambda test: pytest.mark.slow(pytest.mark.xdist_group(name)(test))
+# The tests sharing the smoke run (or the 4-device run) form a group each, so that the two run
+# beside each other on two workers; they are whole training runs, in the slow tier.
+SMOKE_GROUP = slow("train_smoke")
+DEVICES_GROUP = slow("train_devices")
 
 
-SMOKE_GROUP = _slow_group("train_smoke")
-DEVICES_GROUP = _slow_group("train_devices")
-
-
-def _env(tmp_cache: pathlib.Path, data_dir: pathlib.Path) -> dict:
+def _env() -> dict:
+    """A subprocess's environment: the suite's compilation cache and datasets (conftest.py)."""
     env = dict(os.environ)
-    env["BOREJAX_JAX_CACHE"] = str(tmp_cache)
-    env["BOREJAX_DATA"] = str(data_dir)
     env["PYTHONPATH"] = str(REPO) + os.pathsep + env.get("PYTHONPATH", "")
     env.pop("XLA_FLAGS", None)
     return env
@@ -43,12 +38,7 @@ def _env(tmp_cache: pathlib.Path, data_dir: pathlib.Path) -> dict:
 
 @pytest.fixture(scope="module")
 def shared(tmp_path_factory):
-    """One synthetic dataset and one compilation cache for every run in this module."""
-    base = tmp_path_factory.mktemp("train")
-    cache, data = base / "jax_cache", base / "data"
-    os.environ["BOREJAX_JAX_CACHE"] = str(cache)
-    os.environ["BOREJAX_DATA"] = str(data)
-    return {"base": base, "cache": cache, "data": data}
+    return {"base": tmp_path_factory.mktemp("train")}
 
 
 @pytest.fixture(scope="module")
@@ -233,7 +223,7 @@ def test_kill9_then_resume_matches_uninterrupted(smoke_run, shared, tmp_path):
     uninterrupted in-process run."""
     workdir = tmp_path / "killed"
     cmd = [sys.executable, "-m", "borejax.train", "--config", SMOKE, "--workdir", str(workdir)]
-    env = _env(shared["cache"], shared["data"])
+    env = _env()
     proc = subprocess.Popen(cmd, cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     ckpt = workdir / "stage1" / "checkpoints"
     deadline = time.time() + 300
@@ -459,7 +449,7 @@ def worker_script(shared):
 @pytest.fixture(scope="module")
 def four_devices(shared, worker_script):
     """One step on 1 of 4 forced host devices and on all 4, in one subprocess."""
-    env = _env(shared["cache"], shared["data"])
+    env = _env()
     env["XLA_FLAGS"] = "--xla_force_host_platform_device_count=4"
     res = subprocess.run([sys.executable, str(worker_script), "devices"], cwd=REPO, env=env, capture_output=True,
                          text=True, timeout=600)
@@ -483,7 +473,7 @@ def test_two_processes_with_jax_distributed_agree(shared, worker_script, four_de
     port = portpicker.pick_unused_port()
     procs = []
     for pid in range(2):
-        env = _env(shared["cache"], shared["data"])
+        env = _env()
         env.update(BOREJAX_COORDINATOR=f"127.0.0.1:{port}", BOREJAX_NUM_PROCESSES="2",
                    BOREJAX_PROCESS_ID=str(pid), JAX_PLATFORMS="cpu")
         procs.append(subprocess.Popen([sys.executable, str(script), "dist"], cwd=REPO, env=env,

@@ -13,13 +13,15 @@ import zipfile
 import numpy as np
 import pytest
 
+from tests.marks import slow
+
 REPO = pathlib.Path(__file__).resolve().parents[1]
 SCRIPTS = ("borejax-train", "borejax-infer", "borejax-evaluate", "borejax-export", "borejax-convert",
            "borejax-video-to-dataset", "borejax-pseudo-depth")
 
 # One worker for the module: its wheel fixture is built once, and two in-tree `pip wheel` builds at
 # once collide in build/ (seen: "File exists: build/bdist.../borejax-0.1.0.dist-info").
-pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("wheel")]
+pytestmark = slow("wheel")
 
 
 def _run(cmd, cwd, env, timeout=600) -> subprocess.CompletedProcess:
@@ -59,7 +61,8 @@ def test_installed_commands_run_from_any_folder(wheel, tmp_path):
          env=env, timeout=900)
     work = tmp_path / "elsewhere"
     work.mkdir()
-    env.update(BOREJAX_DATA=str(tmp_path / "data"), BOREJAX_JAX_CACHE=str(tmp_path / "cache"), BOREJAX_JEMALLOC="0")
+    # The suite's compilation cache and datasets (tests/conftest.py): the smoke run's programs.
+    env.update(BOREJAX_JEMALLOC="0")
     py = bin_ / "python"
 
     # The package, not the checkout: and importing it leaves XLA_FLAGS as it was.

@@ -74,6 +74,7 @@ def run(args: argparse.Namespace) -> dict:
         tmp = tempfile.TemporaryDirectory(prefix="borejax_bench_run_")
         env = dict(os.environ)
         if not args.warm_cache:
+            env.pop("JAX_COMPILATION_CACHE_DIR", None)  # JAX's own variable would win over ours
             env["BOREJAX_JAX_CACHE"] = str(pathlib.Path(tmp.name) / "jax_cache")
         if args.workdir is None:
             workdir = pathlib.Path(tmp.name) / "run"
