@@ -295,10 +295,6 @@ def candidates(obj, o: np.ndarray, d: np.ndarray) -> np.ndarray:
     return np.flatnonzero(near)
 
 
-def _subset(o: np.ndarray, idx: np.ndarray) -> np.ndarray:
-    return o if o.ndim == 1 else o[:, idx]
-
-
 @dataclasses.dataclass(frozen=True)
 class Picture:
     """A flat rectangle on a wall (its own class and texture): u is the horizontal wall axis."""

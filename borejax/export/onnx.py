@@ -256,26 +256,22 @@ def relative_error(pred: np.ndarray, ref: np.ndarray) -> dict[str, float]:
 # ----------------------------------------------------------------------------------------------
 # float16 copy
 
-# Op types left in float32 besides onnxruntime's own list (its DEFAULT_OP_BLOCK_LIST: Range, Min,
-# Max, Upsample, ...): none is needed by DepthNet's graph so far (see to_float16).
-FP16_KEEP_FLOAT32_OPS: tuple[str, ...] = ()
 
-
-def to_float16(model: onnx.ModelProto, keep_float32_ops: tuple[str, ...] = FP16_KEEP_FLOAT32_OPS) -> onnx.ModelProto:
+def to_float16(model: onnx.ModelProto) -> onnx.ModelProto:
     """A float16 copy through onnxruntime's float16 converter.
 
     Weights and activations become float16; values beyond float16's range are clamped to ±65504
     (and nonzero ones below its smallest subnormal to ±5.96e-8) instead of becoming inf or 0;
     ``image`` and ``depth`` stay float32 (``keep_io_types``: a Cast at each end), so callers feed
-    the same arrays as to the fp32 file; onnxruntime's list of ops that misbehave in float16 and
-    ``keep_float32_ops`` run in float32 between Casts. Inputs that are sizes or scales (Resize's)
-    stay float32 whatever the precision.
+    the same arrays as to the fp32 file; onnxruntime's list of ops that misbehave in float16
+    (DEFAULT_OP_BLOCK_LIST: Range, Min, Max, Upsample, ...) runs in float32 between Casts. Inputs
+    that are sizes or scales (Resize's) stay float32 whatever the precision.
     """
     from onnxruntime.transformers.float16 import DEFAULT_OP_BLOCK_LIST, convert_float_to_float16
 
     m = onnx.ModelProto()
     m.CopyFrom(model)
-    m = convert_float_to_float16(m, keep_io_types=True, op_block_list=list(DEFAULT_OP_BLOCK_LIST) + list(keep_float32_ops))
+    m = convert_float_to_float16(m, keep_io_types=True, op_block_list=list(DEFAULT_OP_BLOCK_LIST))
     graph_opt.toposort(m.graph)  # the converter appends its Casts at the end of the node list
     return m
 

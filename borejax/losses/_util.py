@@ -16,11 +16,6 @@ SOBEL_Y = ((-1.0, -2.0, -1.0), (0.0, 0.0, 0.0), (1.0, 2.0, 1.0))
 SOBEL_Y_UP = ((1.0, 2.0, 1.0), (0.0, 0.0, 0.0), (-1.0, -2.0, -1.0))
 
 
-def check_ndim(name: str, x: Array, ndim: int, what: str) -> None:
-    if x.ndim != ndim:
-        raise ValueError(f"{name} must be {what}, got shape {tuple(x.shape)}")
-
-
 def check_same_shape(name_a: str, a: Array, name_b: str, b: Array) -> None:
     if tuple(a.shape) != tuple(b.shape):
         raise ValueError(

@@ -8,7 +8,7 @@ BatchNorm's running variance. Layers whose op has a fast CPU form take an `ops` 
 
 from __future__ import annotations
 
-from typing import Callable, Sequence
+from typing import Callable
 
 import flax.linen as nn
 import jax
@@ -225,10 +225,6 @@ class ConvBN(nn.Module):
                  use_bias=False, ops=self.ops, name="conv")(x)
         x = batch_norm(train, name="bn", ops=self.ops)(x)
         return self.act(x) if self.act is not None else x
-
-
-def concat_channels(xs: Sequence[jax.Array]) -> jax.Array:
-    return jnp.concatenate(list(xs), axis=-1)
 
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
