@@ -39,6 +39,8 @@ from typing import Any, Iterable, Mapping, Sequence
 
 import numpy as np
 
+from borejax import input_size
+
 DATASETS = ("synthetic", "nyu", "kitti", "ibims", "folder")
 # dataset → (metrics protocol name, default cap in metres, default network size)
 _PROTOCOL = {
@@ -247,8 +249,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         height = args.height or int(meta.get("height", h_def))
         width = args.width or int(meta.get("width", w_def))
         for flag, v in (("--height", height), ("--width", width)):
-            if v <= 0 or v % 32:
-                raise UserError(f"{flag} {v}: the network needs a positive multiple of 32")
+            if msg := input_size.problem(flag, v):
+                raise UserError(msg)
         if args.baseline and args.no_median_scaling:
             raise UserError("--baseline needs median scaling (drop --no-median-scaling)")
         try:

@@ -49,6 +49,8 @@ from typing import Any, Iterator, Sequence
 
 import numpy as np
 
+from borejax import input_size
+
 VIDEO_EXTENSIONS = (".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v")
 DEFAULT_HEIGHT, DEFAULT_WIDTH = 256, 320
 PNG_SCALE = 1000.0  # 16-bit depth png counts per metre (millimetres)
@@ -512,9 +514,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _check_size(height: int, width: int) -> None:
     for flag, v in (("--height", height), ("--width", width)):
-        if v <= 0 or v % 32:
-            raise UserError(f"{flag} {v}: the network needs a positive multiple of 32 (e.g. "
-                            f"{max(32, round(v / 32) * 32)})")
+        if msg := input_size.problem(flag, v):
+            raise UserError(msg)
 
 
 def _check_output_dir(output: pathlib.Path) -> None:

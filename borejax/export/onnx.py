@@ -36,6 +36,7 @@ import numpy as np
 import onnx
 from onnx import helper
 
+from borejax import input_size
 from borejax.export import graph as graph_opt
 
 __all__ = [
@@ -367,8 +368,9 @@ def export_depthnet(
     say = log or (lambda _msg: None)
     output = pathlib.Path(output)
     _check_output_path(output)
-    if height <= 0 or width <= 0 or height % 32 or width % 32:
-        raise ValueError(f"--height/--width {height}x{width}: both must be positive multiples of 32")
+    for flag, v in (("--height", height), ("--width", width)):
+        if msg := input_size.problem(flag, v):
+            raise ValueError(msg)
     if batch_size < 1:
         raise ValueError(f"--batch-size {batch_size}: must be ≥ 1")
     if int8 is not None and int8 not in quantize.PRESETS:

@@ -15,6 +15,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from borejax import input_size
 from borejax.ops import PLAIN, Ops
 
 # PyTorch BatchNorm2d(momentum=0.1, eps=1e-5) in flax terms.
@@ -78,11 +79,11 @@ def check_multiple_of_32(x: jax.Array, what: str) -> None:
     if x.ndim != 4:
         raise ValueError(f"{what}: expected an NHWC batch (B, H, W, C), got shape {tuple(x.shape)}")
     h, w = x.shape[1], x.shape[2]
-    if h % 32 or w % 32:
+    if not (input_size.is_valid(h) and input_size.is_valid(w)):
         raise ValueError(
             f"{what}: input height and width must be multiples of 32, got shape {tuple(x.shape)} "
-            f"(H={h}, W={w}); resize or pad the image, e.g. to {max(32, round(h / 32) * 32)}x"
-            f"{max(32, round(w / 32) * 32)}"
+            f"(H={h}, W={w}); resize or pad the image, e.g. to {input_size.nearest(h)}x"
+            f"{input_size.nearest(w)}"
         )
 
 

@@ -28,6 +28,7 @@ import pathlib
 import sys
 from typing import Sequence
 
+from borejax import input_size
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -83,9 +84,8 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     try:
         for flag, v in (("--height", args.height), ("--width", args.width)):
-            if v <= 0 or v % 32:
-                raise UserError(f"{flag} {v}: the network needs a positive multiple of 32 "
-                                f"(e.g. {max(32, round(v / 32) * 32)})")
+            if msg := input_size.problem(flag, v):
+                raise UserError(msg)
         out = pathlib.Path(args.output)
         if out.suffix != ".onnx":
             raise UserError(f"--output {out}: expected a file name ending in .onnx")

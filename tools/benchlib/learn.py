@@ -73,14 +73,14 @@ def run(args: argparse.Namespace) -> dict:
     from borejax.data import pipeline
     from borejax.data.synthetic import ensure_default_dataset
     from borejax.evaluate import evaluate_depth
-    from borejax import ops
+    from borejax import input_size, ops
     from borejax.models import DepthNet, init_variables, normalize_image
 
     try:
         height, width = (int(v) for v in args.size.lower().split("x"))
     except ValueError:
         raise SystemExit(f"bench learn: --size {args.size!r} is not HxW, e.g. 96x128") from None
-    if height % 32 or width % 32:
+    if not (input_size.is_valid(height) and input_size.is_valid(width)):
         raise SystemExit(f"bench learn: --size {args.size} must be multiples of 32")
     steps = 4 if args.quick else args.steps
     every = 2 if args.quick else args.eval_every
