@@ -57,10 +57,6 @@ def mean_on_mask(values: Array, mask: Array, min_pixels: float = 100.0) -> Array
     return jnp.where(enough, total / jnp.where(enough, count, 1.0), 0.0)
 
 
-def reflect_pad(x: Array, pad: int) -> Array:
-    return jnp.pad(x, ((0, 0), (pad, pad), (pad, pad), (0, 0)), mode="reflect")
-
-
 def box_mean(x: Array, k: int) -> Array:
     """k x k mean over VALID windows of an NHWC array (separable sums, then one division)."""
     s = lax.reduce_window(x, np.zeros((), x.dtype), lax.add, (1, k, 1, 1), (1, 1, 1, 1), "VALID")

@@ -21,8 +21,9 @@ import jax
 import jax.numpy as jnp
 
 from borejax.geometry import Sampling, inverse_warp
-from borejax.losses._util import box_mean, check_nhwc, check_same_shape, mean_on_mask, reflect_pad
+from borejax.losses._util import box_mean, check_nhwc, check_same_shape, mean_on_mask
 from borejax.losses.geometry import depth_inconsistency
+from borejax.models.layers import reflect_pad
 
 Array = jnp.ndarray
 
