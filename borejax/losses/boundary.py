@@ -33,6 +33,7 @@ from borejax.losses._util import (
     check_same_shape,
     correlate3x3,
     l2_normalize,
+    mean_on_mask,
     min_pool3x3,
     safe_sqrt,
 )
@@ -108,12 +109,6 @@ def boundary_valid_mask(pseudo_depth: Array) -> Array:
     return min_pool3x3((pseudo_depth > 0).astype(pseudo_depth.dtype)) > 0
 
 
-def _masked_mean(values: Array, mask: Array) -> Array:
-    mask = jnp.broadcast_to(mask, values.shape).astype(values.dtype)
-    count = jnp.sum(mask)
-    return jnp.sum(values * mask) / jnp.maximum(count, 1.0)
-
-
 def boundary_terms(depth: Array, pseudo_depth: Array, K: Array) -> tuple[Array, Array]:
     """The two parts of L_bnd before weighting: (normal L1, Sobel-boundary L1), each a scalar.
 
@@ -131,11 +126,11 @@ def boundary_terms(depth: Array, pseudo_depth: Array, K: Array) -> tuple[Array, 
     normal_diff = jnp.mean(
         jnp.abs(depth_to_normals(depth, K) - depth_to_normals(pseudo_depth, K)), axis=-1, keepdims=True
     )
-    normal_term = _masked_mean(normal_diff, valid)
+    normal_term = mean_on_mask(normal_diff, valid, min_pixels=0)
 
     depth_n = depth / masked_lower_median(depth, pixel_valid)
     pseudo_n = pseudo_depth / masked_lower_median(pseudo_depth, pixel_valid)
-    edge_term = _masked_mean(jnp.abs(sobel_magnitude(depth_n) - sobel_magnitude(pseudo_n)), valid)
+    edge_term = mean_on_mask(jnp.abs(sobel_magnitude(depth_n) - sobel_magnitude(pseudo_n)), valid, min_pixels=0)
     return normal_term, edge_term
 
 
@@ -161,4 +156,4 @@ def normal_l1_loss(pred_normal: Array, pseudo_normal: Array, mask: Array | None 
     diff = jnp.abs(pred_normal - jax.lax.stop_gradient(pseudo_normal))
     if mask is None:
         return jnp.mean(diff)
-    return _masked_mean(diff, mask)
+    return mean_on_mask(diff, mask, min_pixels=0)
