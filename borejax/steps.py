@@ -14,10 +14,10 @@ import optax
 from flax import struct
 
 from borejax import losses
+from borejax.data.folders import IGNORE_LABEL
 from borejax.models import DepthNet, PoseNet, SegNet, normalize_image
 
 PyTree = Any
-IGNORE_LABEL = 255
 
 
 class TrainState(struct.PyTreeNode):

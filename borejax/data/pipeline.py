@@ -39,8 +39,6 @@ from borejax.data import DataError
 from borejax.data import folders, testsets, transforms
 from borejax.data import io as dio
 
-IGNORE_LABEL = 255
-
 
 class TrainLoader:
     """Deterministic, resumable, sharded training batches from `root/training/<split>.txt` scenes.
