@@ -21,7 +21,7 @@ __all__ = ["colorize"]
 
 @functools.lru_cache(maxsize=16)
 def _lut(cmap: str) -> np.ndarray:
-    """256-entry uint8 RGB table of a matplotlib colormap (cached: building one costs ~1 ms)."""
+    """256-entry uint8 RGB table of a matplotlib colormap (cached: every frame of a video asks for it)."""
     import matplotlib
 
     try:

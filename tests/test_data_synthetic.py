@@ -267,8 +267,8 @@ def test_stale_partial_folders_are_removed_and_a_held_lock_is_announced(tmp_path
 
 def test_rendering_from_a_scripts_top_level_fails_instead_of_hanging(tmp_path):
     """The spawned render workers import the calling script again; one that renders at its top
-    level (no `if __name__ == "__main__":`) used to hang for ever, its workers waiting on the
-    parent's lock or failing and being replaced. Now the run stops with the fix in its message
+    level (no `if __name__ == "__main__":`) would hang for ever, its workers waiting on the
+    parent's lock or failing and being replaced. Instead the run stops with the fix in its message
     and leaves no folder behind."""
     root = tmp_path / "synth"
     script = tmp_path / "unguarded.py"

@@ -139,7 +139,7 @@ def test_posenet_parameter_count(pose_golden, pose_vars):
 # --- shapes, modes and errors (no 256x320 compiles) ---------------------------------------------
 
 
-# The fast tier traces the paper's encoder; the larger published ones (6-14 s each) are slow.
+# The fast tier traces the paper's encoder; the larger published ones are slow.
 @pytest.mark.parametrize("name", ["mpvit_tiny"] + [pytest.param(n, marks=pytest.mark.slow)
                                                    for n in ("mpvit_xsmall", "mpvit_small", "mpvit_base")])
 def test_depthnet_shapes_every_size(name):

@@ -1,7 +1,7 @@
 """Fast variable initialisation.
 
 `module.init` under jit compiles one random-number program per parameter (about 600 for DepthNet)
-and takes minutes on a small CPU; run eagerly it is no faster. `init_variables` traces the module
+and is slow on a CPU; run eagerly it is no faster. `init_variables` traces the module
 once (`jax.eval_shape`) for the structure and fills it with numpy: the distributions that the layers
 declare (`layers.KERNEL_INIT`: LeCun normal truncated at ±2σ; `layers.BIAS_INIT`: zeros; BatchNorm
 scales 1, statistics 0 / 1; tests/test_models.py checks them against `module.init`), deterministic
