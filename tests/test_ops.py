@@ -18,7 +18,7 @@ NHWC = ("NHWC", "HWIO", "NHWC")
 
 
 def _normal(key, shape, scale=1.0):
-    # numpy, not jax.random: an eager jax.random call compiles per shape (40 s at collection).
+    # numpy, not jax.random: an eager jax.random call compiles a program per shape.
     return jnp.asarray(scale * np.random.default_rng(key).standard_normal(shape), jnp.float32)
 
 

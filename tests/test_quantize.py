@@ -265,8 +265,8 @@ REPO = pathlib.Path(__file__).resolve().parents[1]
 
 @pytest.fixture(scope="module")
 def trained_checkpoint(tmp_path_factory):
-    """A DepthNet trained by the real trainer (configs/smoke.py, stage 1 alone, 100 steps: about
-    100 s on 2 cores). A supervised fit to these few frames' GT depth is no stand-in: it memorises
+    """A DepthNet trained by the real trainer (configs/smoke.py, stage 1 alone, 100 steps).
+    A supervised fit to these few frames' GT depth is no stand-in: it memorises
     them, and the memorised network amplifies int8 noise (AbsRel 0.03-0.07 against float32, where
     self-supervised weights give 0.004 here and the default run's 0.003-0.005)."""
     from borejax import train

@@ -17,7 +17,7 @@ from benchlib.torchref import step as torch_step
 
 H, W, B, R = 64, 96, 2, 2
 LR = 1e-4
-# One worker builds the module fixture (a 2-minute compile of the jitted step) for all three tests;
+# One worker builds the module fixture (the jitted step's costly compile) for all three tests;
 # the slow tier (`-m "not slow"` leaves it out; tests/test_torchref_losses.py and _nets.py stay).
 pytestmark = [pytest.mark.xdist_group("torchref_step"), pytest.mark.slow]
 

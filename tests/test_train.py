@@ -250,7 +250,7 @@ def test_kill9_then_resume_matches_uninterrupted(smoke_run, shared, tmp_path):
     res = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=600)
     assert res.returncode == 0, res.stderr[-3000:]
     assert "resumed from step" in res.stdout
-    # Synchronous saves: orbax's "waiting for previous save" warning no longer breaks the bar.
+    # Synchronous saves: orbax's "waiting for previous save" warning would break the bar.
     assert "Waiting for previous save" not in res.stderr
     for a, b in zip(_final_params(smoke_run["workdir"]), _final_params(workdir)):
         np.testing.assert_allclose(b, a, rtol=0, atol=1e-6)
@@ -500,7 +500,7 @@ def test_two_processes_with_jax_distributed_agree(shared, worker_script, four_de
     # compared in float64 only, where rounding cannot flip a ReLU or a bilinear cell
     # (run_one_step's docstring): in float32 the gradient norm of this case can move 2.5e-5
     # between equal computations, so a float32 comparison could only be coarse, and its two
-    # compiles per process cost about 80 s of the suite. Float32 sharding of the train step is
+    # compiles per process are not worth it. Float32 sharding of the train step is
     # the 4-device test's; float32 across processes is checked on the reduction step.
     np.testing.assert_allclose(np.asarray(outs[0]["all64"]), np.asarray(four_devices["one64"]),
                                rtol=1e-9, atol=1e-12)
