@@ -36,6 +36,7 @@ import numpy as np
 import onnx
 from onnx import helper
 
+from borejax import input_size
 from borejax.export import graph as graph_opt
 
 __all__ = [
@@ -256,26 +257,22 @@ def relative_error(pred: np.ndarray, ref: np.ndarray) -> dict[str, float]:
 # ----------------------------------------------------------------------------------------------
 # float16 copy
 
-# Op types left in float32 besides onnxruntime's own list (its DEFAULT_OP_BLOCK_LIST: Range, Min,
-# Max, Upsample, ...): none is needed by DepthNet's graph so far (see to_float16).
-FP16_KEEP_FLOAT32_OPS: tuple[str, ...] = ()
 
-
-def to_float16(model: onnx.ModelProto, keep_float32_ops: tuple[str, ...] = FP16_KEEP_FLOAT32_OPS) -> onnx.ModelProto:
+def to_float16(model: onnx.ModelProto) -> onnx.ModelProto:
     """A float16 copy through onnxruntime's float16 converter.
 
     Weights and activations become float16; values beyond float16's range are clamped to ±65504
     (and nonzero ones below its smallest subnormal to ±5.96e-8) instead of becoming inf or 0;
     ``image`` and ``depth`` stay float32 (``keep_io_types``: a Cast at each end), so callers feed
-    the same arrays as to the fp32 file; onnxruntime's list of ops that misbehave in float16 and
-    ``keep_float32_ops`` run in float32 between Casts. Inputs that are sizes or scales (Resize's)
-    stay float32 whatever the precision.
+    the same arrays as to the fp32 file; onnxruntime's list of ops that misbehave in float16
+    (DEFAULT_OP_BLOCK_LIST: Range, Min, Max, Upsample, ...) runs in float32 between Casts. Inputs
+    that are sizes or scales (Resize's) stay float32 whatever the precision.
     """
     from onnxruntime.transformers.float16 import DEFAULT_OP_BLOCK_LIST, convert_float_to_float16
 
     m = onnx.ModelProto()
     m.CopyFrom(model)
-    m = convert_float_to_float16(m, keep_io_types=True, op_block_list=list(DEFAULT_OP_BLOCK_LIST) + list(keep_float32_ops))
+    m = convert_float_to_float16(m, keep_io_types=True, op_block_list=list(DEFAULT_OP_BLOCK_LIST))
     graph_opt.toposort(m.graph)  # the converter appends its Casts at the end of the node list
     return m
 
@@ -371,8 +368,9 @@ def export_depthnet(
     say = log or (lambda _msg: None)
     output = pathlib.Path(output)
     _check_output_path(output)
-    if height <= 0 or width <= 0 or height % 32 or width % 32:
-        raise ValueError(f"--height/--width {height}x{width}: both must be positive multiples of 32")
+    for flag, v in (("--height", height), ("--width", width)):
+        if msg := input_size.problem(flag, v):
+            raise ValueError(msg)
     if batch_size < 1:
         raise ValueError(f"--batch-size {batch_size}: must be ≥ 1")
     if int8 is not None and int8 not in quantize.PRESETS:

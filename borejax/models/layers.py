@@ -8,13 +8,14 @@ BatchNorm's running variance. Layers whose op has a fast CPU form take an `ops` 
 
 from __future__ import annotations
 
-from typing import Callable, Sequence
+from typing import Callable
 
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from borejax import input_size
 from borejax.ops import PLAIN, Ops
 
 # PyTorch BatchNorm2d(momentum=0.1, eps=1e-5) in flax terms.
@@ -78,11 +79,11 @@ def check_multiple_of_32(x: jax.Array, what: str) -> None:
     if x.ndim != 4:
         raise ValueError(f"{what}: expected an NHWC batch (B, H, W, C), got shape {tuple(x.shape)}")
     h, w = x.shape[1], x.shape[2]
-    if h % 32 or w % 32:
+    if not (input_size.is_valid(h) and input_size.is_valid(w)):
         raise ValueError(
             f"{what}: input height and width must be multiples of 32, got shape {tuple(x.shape)} "
-            f"(H={h}, W={w}); resize or pad the image, e.g. to {max(32, round(h / 32) * 32)}x"
-            f"{max(32, round(w / 32) * 32)}"
+            f"(H={h}, W={w}); resize or pad the image, e.g. to {input_size.nearest(h)}x"
+            f"{input_size.nearest(w)}"
         )
 
 
@@ -225,10 +226,6 @@ class ConvBN(nn.Module):
                  use_bias=False, ops=self.ops, name="conv")(x)
         x = batch_norm(train, name="bn", ops=self.ops)(x)
         return self.act(x) if self.act is not None else x
-
-
-def concat_channels(xs: Sequence[jax.Array]) -> jax.Array:
-    return jnp.concatenate(list(xs), axis=-1)
 
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
