@@ -176,11 +176,11 @@ _DISTINCT = jnp.asarray(np.random.default_rng(6).permutation(3 * 4 * 6 * 5).resh
                          + [pytest.param(Case("max_pool-distinct", lambda o: o.max_pool, (_DISTINCT,)),
                                          id="max_pool-distinct")])
 def test_gradients_numerically(case):
-    """Both op sets' gradients against finite differences (float32: loose tolerances)."""
-    for op_set in (PLAIN, CPU):
-        f = case.call(op_set)
-        weights = [_normal(9, a.shape) for a in jax.tree.leaves(jax.eval_shape(f, *case.args))]
-        check_grads(jax.jit(_loss(f, weights)), case.args, order=1, modes=("rev",), eps=1e-2, atol=5e-2, rtol=5e-2)
+    """The CPU op set's written-out gradients against finite differences (float32: loose
+    tolerances). PLAIN's are lax's autodiff, and the harness above holds CPU's to them."""
+    f = case.call(CPU)
+    weights = [_normal(9, a.shape) for a in jax.tree.leaves(jax.eval_shape(f, *case.args))]
+    check_grads(jax.jit(_loss(f, weights)), case.args, order=1, modes=("rev",), eps=1e-2, atol=5e-2, rtol=5e-2)
 
 
 @pytest.mark.parametrize("shape", [(2, 5, 7, 24), (16, 3), (2, 4, 6, 9)])
@@ -203,9 +203,14 @@ def test_for_backend():
 
 def _assert_impls_agree(make, x, param_atol):
     """Outputs and gradients of the layer `make(ops)` (non-zero parameters) on the CPU op set
-    (written-out VJPs) and on the plain one (single XLA conv / dot ops with autodiff)."""
-    variables = jax.tree.map(lambda a: a + 0.1, make(PLAIN).init(jax.random.PRNGKey(1), x))  # non-zero bias
-    ct = jax.random.normal(jax.random.PRNGKey(2), make(PLAIN).apply(variables, x).shape)
+    (written-out VJPs) and on the plain one (single XLA conv / dot ops with autodiff): the
+    layer's wiring of its variables and options into the op, at one shape (the op's shapes are
+    the harness's)."""
+    leaves, tree = jax.tree.flatten(jax.eval_shape(make(PLAIN).init, jax.random.PRNGKey(1), x))
+    # numpy draws at the initialiser's scale (1/√fan-in), shifted off zero (a non-zero bias)
+    variables = tree.unflatten([_normal(10 + i, a.shape, 1 / np.sqrt(np.prod(a.shape[:-1])) if a.ndim > 1 else 0.3)
+                                + 0.1 for i, a in enumerate(leaves)])
+    ct = _normal(2, jax.eval_shape(make(PLAIN).apply, variables, x).shape)
 
     out = {}
     for op_set in (CPU, PLAIN):
@@ -223,28 +228,27 @@ def _assert_impls_agree(make, x, param_atol):
         np.testing.assert_allclose(a, b, atol=param_atol, rtol=1e-5)
 
 
-@pytest.mark.parametrize("make", [lambda o: layers.PointwiseConv(6, 1, ops=o), lambda o: layers.PointwiseConv(6, 2, ops=o),
-                                  lambda o: layers.PointwiseConv(6, 1, use_bias=False, ops=o),
-                                  lambda o: layers.Dense(6, ops=o)],
-                         ids=["pointwise", "pointwise-stride2", "pointwise-no-bias", "dense"])
+@pytest.mark.parametrize("make", [lambda o: layers.PointwiseConv(6, 2, ops=o), lambda o: layers.Dense(6, ops=o)],
+                         ids=["pointwise-stride2", "dense"])
 def test_dense_vjp_matches_autodiff(make):
     """1x1 convs and Dense layers: `cpu.dense`'s VJP against XLA's conv / dot."""
-    _assert_impls_agree(make, jax.random.normal(jax.random.PRNGKey(0), (2, 7, 5, 4)), 1e-5)
+    _assert_impls_agree(make, _normal(0, (2, 7, 5, 4)), 1e-5)
 
 
-@pytest.mark.parametrize("shape", [(3, 6, 10, 5), (2, 4, 7, 3), (16, 8)], ids=["groups-5", "groups-7", "2d"])
-def test_batch_norm_train_matches_flax(shape):
+def test_batch_norm_train_matches_flax():
     """`BatchNormTrain` (what training uses) against nn.BatchNorm: same variables, output,
     running mean and gradients of params and input, and PyTorch's running variance (the unbiased
     batch variance); on the CPU op set and on the plain one; and the CPU VJP of the returned
-    statistics against autodiff of the same formulas."""
+    statistics against autodiff of the same formulas. One shape: the op's others (sum_rows's
+    column groups of 7 and its 2-D path) are the harness's."""
+    shape = (3, 6, 10, 5)
     rng = np.random.default_rng(0)
     x = jnp.asarray(rng.normal(size=shape).astype(np.float32) * 2 + 1)
     w = jnp.asarray(rng.normal(size=shape).astype(np.float32))
     ref = nn.BatchNorm(use_running_average=False, momentum=layers.BN_MOMENTUM, epsilon=layers.BN_EPS)
     new = layers.BatchNormTrain(ops=CPU)
     v = ref.init(jax.random.PRNGKey(0), x)
-    assert jax.tree.structure(v) == jax.tree.structure(new.init(jax.random.PRNGKey(0), x))
+    assert jax.tree.structure(v) == jax.tree.structure(jax.eval_shape(new.init, jax.random.PRNGKey(0), x))
     v = jax.tree.map(lambda a: a + jnp.asarray(rng.normal(size=a.shape).astype(np.float32)) * 0.3, v)
 
     def run(mod):
@@ -285,23 +289,14 @@ def test_batch_norm_train_matches_flax(shape):
                                jax.grad(stats_loss(by_formula))(x), rtol=1e-5, atol=1e-5)
 
 
-def _slow(*values):
-    return pytest.param(*values, marks=pytest.mark.slow)
-
-
-# the fast tier: multiplier 1 and 2 at stride 1; the other strides, windows and widths are slow
-@pytest.mark.parametrize("kernel,stride,mult,size", [(3, 1, 1, (12, 10)), _slow(3, 2, 1, (12, 10)),
-                                                     _slow(3, 2, 1, (11, 9)), _slow(7, 1, 1, (12, 10)),
-                                                     _slow(5, 2, 1, (9, 12)), (3, 1, 2, (12, 10)),
-                                                     _slow(3, 1, 2, (6, 13))])
-def test_depthwise_impls_agree(kernel, stride, mult, size):
-    """The shifted sum and its hand-written VJP (kernel and bias) against XLA's grouped conv
-    and its autodiff. Output widths 10, 5, 6 and 13 cover the gradients' column groups of 5,
-    5 (one group), 6 and 1."""
-    x = jax.random.normal(jax.random.PRNGKey(0), (2, *size, 4))
-    _assert_impls_agree(lambda o: layers.DepthwiseConv(4 * mult, kernel, stride, ops=o), x, 1e-4)
+def test_depthwise_impls_agree():
+    """The DepthwiseConv layer on the shifted sum and its hand-written VJP (kernel and bias)
+    against XLA's grouped conv and its autodiff, with its window, stride and multiplier off
+    their defaults (the op's other shapes are the harness's); and its check on the multiplier."""
+    x = _normal(0, (2, 12, 10, 4))
+    _assert_impls_agree(lambda o: layers.DepthwiseConv(4 * 2, 5, 2, ops=o), x, 1e-4)
     with pytest.raises(ValueError, match="not a multiple of 4 inputs"):
-        layers.DepthwiseConv(6, kernel, stride, ops=CPU).init(jax.random.PRNGKey(0), x)
+        layers.DepthwiseConv(6, 5, 2, ops=CPU).init(jax.random.PRNGKey(0), x)
 
 
 @pytest.mark.parametrize("size", [(8, 10), (7, 9), (2, 2)])
@@ -310,7 +305,7 @@ def test_max_pool_vjp_matches_autodiff(size):
     from 4 levels so that windows hold tied maxima (after ReLU most do), and at odd sizes where
     the last window hangs over the padding."""
     x = jnp.asarray(np.random.default_rng(1).integers(0, 4, (3, *size, 5)).astype(np.float32))
-    w = jax.random.normal(jax.random.PRNGKey(2), (3, (size[0] + 1) // 2, (size[1] + 1) // 2, 5))
+    w = _normal(2, (3, (size[0] + 1) // 2, (size[1] + 1) // 2, 5))
 
     def ref(x):
         return nn.max_pool(x, (3, 3), strides=(2, 2), padding=((1, 1), (1, 1)))
@@ -333,9 +328,7 @@ def test_max_pool_vjp_under_jit_after_a_fused_batch_norm():
     fuses BN + ReLU into the pool's forward and its backward separately and the two copies round
     differently: the stem's gradient still equals autodiff through nn.max_pool. (A backward that
     found each window's winner by `tap == forward output` dropped a third of it here.)"""
-    x = jax.random.normal(jax.random.PRNGKey(0), (2, 32, 48, 6))
-    k = 0.1 * jax.random.normal(jax.random.PRNGKey(1), (7, 7, 6, 16))
-    w = jax.random.normal(jax.random.PRNGKey(2), (2, 8, 12, 16))
+    x, k, w = _normal(0, (2, 32, 48, 6)), _normal(1, (7, 7, 6, 16), 0.1), _normal(2, (2, 8, 12, 16))
 
     def stem(k, pool):
         y = jax.lax.conv_general_dilated(x, k, (2, 2), ((3, 3), (3, 3)), dimension_numbers=NHWC)
