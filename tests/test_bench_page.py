@@ -82,3 +82,22 @@ def test_run_rows_come_from_each_stages_done_json(tmp_path):
                      "constant_abs_rel": 0.25},
                     {"stage": "stage2", "steps": 5, "seconds": 3.0, "abs_rel": None, "untrained_abs_rel": None,
                      "constant_abs_rel": None}]
+
+
+def test_ops_rows_weigh_each_shape_by_its_calls(tmp_path):
+    def row(case, op, calls, pass_, cpu_ms, plain_ms):
+        return {"case": case, "op": op, "shape": "s", "calls": calls, "pass": pass_, "cpu_ms": cpu_ms,
+                "plain_ms": plain_ms, "speedup": plain_ms / cpu_ms}
+
+    rows = [row("train 12x256x320", "depthwise", 3, "forward", 1.0, 2.0),
+            row("train 12x256x320", "depthwise", 1, "forward", 2.0, 2.0),  # (6 + 2) / (3 + 2) = 1.6x
+            row("train 12x256x320", "depthwise", 1, "forward+backward", 4.0, 12.0),
+            row("infer 1x256x320", "depthwise", 1, "forward", 1.0, 0.5),
+            row("train 12x256x320", "batch_norm", 2, "forward+backward", 1.0, 1.25)]
+    _write(tmp_path, "ops.json", section="ops", command="python tools/bench.py ops", jaxlib="0.10.2", rows=rows)
+    figures = page.headline(tmp_path)[0]
+    assert [(r["figure"], r["value"]) for r in figures] == [
+        ("`ops.depthwise`: plain lax time / CPU kernel time (jaxlib 0.10.2, DepthNet's shapes)",
+         "train 12x256x320: fwd+bwd 3.00x, fwd 1.60x; infer 1x256x320: fwd 0.50x"),
+        ("`ops.batch_norm`: plain lax time / CPU kernel time (jaxlib 0.10.2, DepthNet's shapes)",
+         "train 12x256x320: fwd+bwd 1.25x")]

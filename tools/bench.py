@@ -5,6 +5,7 @@
   python tools/bench.py model --quick            # a few iterations: checks that it runs
   python tools/bench.py model --json bench.json  # also write the numbers as JSON
   python tools/bench.py onnx-compare OLD.onnx NEW.onnx --json cmp.json  # two graphs, interleaved
+  python tools/bench.py ops --json benchmarks/ops.json  # each CPU kernel against plain lax at DepthNet's shapes
   python tools/bench.py page                     # BENCHMARKS.md's headline table from benchmarks/*.json
 
 Every section is a module in tools/benchlib/ with DESCRIPTION, add_arguments(parser) and
@@ -42,6 +43,7 @@ SECTIONS = {
     "hostmem": "benchlib.hostmem",
     "profile": "benchlib.profile",
     "pose": "benchlib.pose",
+    "ops": "benchlib.ops",
     "torch": "benchlib.torch_step",
     "infer": "benchlib.infer",
     "run": "benchlib.run",

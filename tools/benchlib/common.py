@@ -58,19 +58,30 @@ def matmul_peak_gflops(n: int = 2048, *, iters: int = 10) -> float:
     return 2.0 * n**3 / (stats["median_ms"] * 1e-3) / 1e9
 
 
+def _cpuinfo() -> str | None:
+    try:
+        with open("/proc/cpuinfo") as f:
+            return f.read()
+    except OSError:
+        return None
+
+
+def isa(info: str | None = None) -> list[str]:
+    """The vector-ISA flags of /proc/cpuinfo that set the float32 and bfloat16 peak ([] if none or unreadable)."""
+    info = _cpuinfo() if info is None else info
+    flags = next((ln.split(":", 1)[1].split() for ln in (info or "").splitlines() if ln.startswith("flags")), [])
+    return [f for f in ("avx2", "avx_vnni", "avx512f", "avx512_vnni", "avx512_bf16", "amx_bf16") if f in flags]
+
+
 def cpu_model() -> str:
     """The CPU's model name and the vector ISA that sets its float32 and bfloat16 peak, from
     /proc/cpuinfo: this machine kind has been an AVX-512/AMX Xeon, an AVX-512 EPYC and an AVX2-only
     EPYC, far apart in matmul speed, so a step time means little without it."""
-    try:
-        with open("/proc/cpuinfo") as f:
-            info = f.read()
-    except OSError:
+    info = _cpuinfo()
+    if info is None:
         return platform.processor() or platform.machine()
     model = next((ln.split(":", 1)[1].strip() for ln in info.splitlines() if ln.startswith("model name")), "")
-    flags = next((ln.split(":", 1)[1].split() for ln in info.splitlines() if ln.startswith("flags")), [])
-    isa = [f for f in ("avx2", "avx_vnni", "avx512f", "avx512_vnni", "avx512_bf16", "amx_bf16") if f in flags]
-    return f"{model or platform.machine()} ({' '.join(isa) or 'no AVX2'})"
+    return f"{model or platform.machine()} ({' '.join(isa(info)) or 'no AVX2'})"
 
 
 def machine() -> dict[str, Any]:

@@ -103,7 +103,27 @@ def _rows_infer(d: dict) -> list[tuple[str, str]]:
     return out
 
 
-EXTRACTORS = {"infer": _rows_infer, "torch": _rows_torch, "run": _rows_run, "suite": _rows_suite}
+def _rows_ops(d: dict) -> list[tuple[str, str]]:
+    """Fast CPU kernels against plain lax (section `ops`): per op, plain / CPU time over the
+    timed shapes, each weighted by how often DepthNet calls it; below 1x the kernel can go."""
+    out = []
+    for op in dict.fromkeys(r["op"] for r in d["rows"]):
+        cases = []
+        for case in dict.fromkeys(r["case"] for r in d["rows"]):
+            ratios = []
+            for pass_, short in (("forward+backward", "fwd+bwd"), ("forward", "fwd")):
+                rows = [r for r in d["rows"] if (r["op"], r["case"], r["pass"]) == (op, case, pass_)]
+                if rows:
+                    ratio = sum(r["calls"] * r["plain_ms"] for r in rows) / sum(r["calls"] * r["cpu_ms"] for r in rows)
+                    ratios.append(f"{short} {ratio:.2f}x")
+            if ratios:
+                cases.append(f"{case}: {', '.join(ratios)}")
+        out.append((f"`ops.{op}`: plain lax time / CPU kernel time (jaxlib {d.get('jaxlib', '?')}, DepthNet's shapes)",
+                    "; ".join(cases)))
+    return out
+
+
+EXTRACTORS = {"infer": _rows_infer, "torch": _rows_torch, "ops": _rows_ops, "run": _rows_run, "suite": _rows_suite}
 ORDER = tuple(EXTRACTORS)
 
 
