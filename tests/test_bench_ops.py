@@ -31,8 +31,11 @@ def test_quick_run_writes_every_kernel_at_the_models_shapes(tmp_path):
     for case, names in called.items():
         rows = [r for r in d["rows"] if r["case"] == case]
         passes = ["forward", "forward+backward"] if case.startswith("train") else ["forward"]
+        # the ops where the CPU set runs a kernel of its own (its conv is lax's but on tiny maps)
+        own = {op for op, n in d["model_calls"][case].items() if n["kernel_calls"]}
+        assert names - {"conv"} <= own <= names
         # --quick: each op's commonest shape, once per pass
-        assert sorted((r["op"], r["pass"]) for r in rows) == sorted((op, p) for op in names for p in passes)
+        assert sorted((r["op"], r["pass"]) for r in rows) == sorted((op, p) for op in own for p in passes)
         for r in rows:
-            assert 1 <= r["calls"] <= d["model_calls"][case][r["op"]]["calls"] and r["shape"]
+            assert 1 <= r["calls"] <= d["model_calls"][case][r["op"]]["kernel_calls"] and r["shape"]
             assert r["cpu_ms"] > 0 and r["plain_ms"] > 0 and r["speedup"] == r["plain_ms"] / r["cpu_ms"]

@@ -7,7 +7,8 @@ XLA:CPU's own lowering catches up (rerun it on each new jaxlib).
 
 The shapes come from tracing DepthNet once per case with an op set that records its calls:
 `train` is the train step's depth net (3 frames × `--batch` images, training-mode BatchNorm),
-forward and forward+backward; `infer` is one image, forward. Each op's `--top` shapes by
+forward and forward+backward; `infer` is one image, forward. Of the calls where the CPU op set
+runs a kernel of its own (its conv is lax's except on tiny maps), each op's `--top` shapes by
 calls × elements (its arrays' sizes, in and out) are timed, jitted, CPU and PLAIN alternating in
 one process (median over `--rounds`).
 """
@@ -98,6 +99,11 @@ def model_calls(encoder: str, images: int, size: tuple[int, int], train: bool,
     return calls
 
 
+def _differs(call: Call, cpu, plain) -> bool:
+    """Whether the CPU op set runs its own kernel for this call (its conv is lax's but on tiny maps)."""
+    return str(jax.make_jaxpr(call.bind(cpu))(*call.arrays())) != str(jax.make_jaxpr(call.bind(plain))(*call.arrays()))
+
+
 def _elements(call: Call, op_set) -> int:
     out = jax.eval_shape(call.bind(op_set), *call.arrays())
     return sum(int(np.prod(a.shape)) for a in call.arrays() + jax.tree.leaves(out))
@@ -151,10 +157,12 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         images, train, passes = cases[case]
         calls = model_calls(args.encoder, images, size, train, fields)
         label = f"{case} {images}x{size[0]}x{size[1]}"
+        own = {c for c in calls if _differs(c, ops.CPU, ops.PLAIN)}
         model[label] = {f: {"calls": sum(n for c, n in calls.items() if c.op == f),
-                            "shapes": sum(1 for c in calls if c.op == f)} for f in fields}
+                            "shapes": sum(1 for c in calls if c.op == f),
+                            "kernel_calls": sum(n for c, n in calls.items() if c.op == f and c in own)} for f in fields}
         for field in fields:
-            ranked = sorted((c for c in calls if c.op == field), key=lambda c: -calls[c] * _elements(c, ops.PLAIN))
+            ranked = sorted((c for c in own if c.op == field), key=lambda c: -calls[c] * _elements(c, ops.PLAIN))
             for call in ranked[:top]:
                 rng = np.random.default_rng(0)
                 arrays = [jnp.asarray(rng.standard_normal(a.shape), a.dtype) for a in call.arrays()]
@@ -166,7 +174,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                                  "plain_ms": ms["plain"], "speedup": ms["plain"] / ms["cpu"]})
     isa = common.isa()
     notes = [f"jaxlib {jaxlib.__version__}, ISA {' '.join(isa) or 'no AVX2'}; encoder {args.encoder}",
-             f"each op's {top} commonest shape(s) by calls × elements; median of {rounds} alternating rounds "
-             f"after {warmup} warm-up call(s); `calls`: how often DepthNet calls the op with that shape"]
+             f"each op's {top} commonest shape(s) by calls × elements among those where the CPU op set runs a "
+             f"kernel of its own; median of {rounds} alternating rounds after {warmup} warm-up call(s); "
+             "`calls`: how often DepthNet calls the op with that shape"]
     return {"rows": rows, "columns": COLUMNS, "jaxlib": jaxlib.__version__, "isa": isa, "model_calls": model,
             "notes": notes}
