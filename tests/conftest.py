@@ -66,13 +66,24 @@ def _group(item: pytest.Item) -> str:
     return marks[0] if marks else item.module.__name__
 
 
+# The longest groups, handed out first in this order: the smoke run before the groups that train
+# its programs again from the cache (quantize's checkpoint, the wheel's one-step run), the
+# 4-device and two-process runs on the other worker meanwhile.
+FIRST = ("train_smoke", "train_devices", "wheel", "tests.test_quantize")
+
+
 def pytest_collection_modifyitems(config, items):
     for item in items:
         if item.get_closest_marker("xdist_group") is None:
             item.add_marker(pytest.mark.xdist_group(item.module.__name__))
     slow_groups = {_group(item) for item in items if item.get_closest_marker("slow")}
+
+    def rank(item):
+        name = _group(item)
+        return FIRST.index(name) if name in FIRST else len(FIRST) + (name not in slow_groups)
+
     # A stable sort: each group's tests stay together and in their order.
-    items.sort(key=lambda item: _group(item) not in slow_groups)
+    items.sort(key=rank)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -13,6 +13,7 @@ import pytest
 
 from borejax import checkpoint, convert
 from borejax.models import DepthNet, PoseNet
+from tests.marks import slow
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 CLI = ROOT / "tools" / "convert_checkpoint.py"
@@ -206,7 +207,7 @@ def test_cli_npz_round_trip(tmp_path, depth_sd, depth_vars, apply_small):
     np.testing.assert_array_equal(depth_fn(variables), depth_fn(depth_vars))
 
 
-@pytest.mark.slow  # both networks through the CLI, compiled twice
+@slow()  # both networks through the CLI, compiled twice
 def test_cli_lightning_ckpt_writes_both_nets(tmp_path, depth_sd, pose_sd, depth_vars, pose_vars, apply_small):
     torch = pytest.importorskip("torch")
     state = {f"depth_net.{k}": torch.from_numpy(v) for k, v in depth_sd.items()}

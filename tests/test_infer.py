@@ -20,6 +20,7 @@ import pytest
 
 from borejax import checkpoint, infer, viz
 from borejax.models import DepthNet
+from tests.marks import slow
 
 H, W = 64, 96  # network size used by the tests (multiples of 32)
 BATCH = 2
@@ -278,7 +279,7 @@ def test_checkpoint_metadata_roundtrip(setup):
     assert meta["model"] == "depthnet"
 
 
-@pytest.mark.slow  # two `python -m borejax.infer` processes
+@slow()  # two `python -m borejax.infer` processes
 def test_command_line_keeps_the_compiled_forward_in_the_cache(setup, tmp_path):
     """`python -m borejax.infer` stores its compiled forward in BOREJAX_JAX_CACHE; run again, it
     loads it (the cache unchanged) and writes the same depth."""

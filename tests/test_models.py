@@ -20,7 +20,7 @@ from borejax.models import (
 )
 from borejax.models import layers
 from borejax.models.posenet import PoseDecoder, ResnetEncoder
-from tests.marks import group
+from tests.marks import group, slow
 
 # Two groups beside the module's own, each sharing one compiled run: three work units for the
 # two workers.
@@ -136,7 +136,7 @@ def test_posenet_parameter_count(pose_golden, pose_vars):
 
 
 # The fast tier traces the paper's encoder; the larger published ones are slow.
-@pytest.mark.parametrize("name", ["mpvit_tiny"] + [pytest.param(n, marks=pytest.mark.slow)
+@pytest.mark.parametrize("name", ["mpvit_tiny"] + [pytest.param(n, marks=slow())
                                                    for n in ("mpvit_xsmall", "mpvit_small", "mpvit_base")])
 def test_depthnet_shapes_every_size(name):
     model = DepthNet(encoder=name)
@@ -329,7 +329,7 @@ def _grouped_convs_and_custom_vjps(f, *args) -> tuple[int, int]:
     return tuple(counts)
 
 
-@pytest.mark.slow  # two whole networks, traced and compiled on both op sets
+@slow()  # two whole networks, traced and compiled on both op sets
 def test_op_sets_run_the_same_networks():
     """DepthNet and PoseNet on the CPU and plain op sets: the same variables, outputs and
     gradients in training mode; the plain trace has grouped convs and no written-out VJP, the CPU

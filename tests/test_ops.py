@@ -13,6 +13,7 @@ from jax.test_util import check_grads
 from borejax import ops
 from borejax.models import layers
 from borejax.ops import CPU, PLAIN, cpu, plain
+from tests.marks import slow
 
 NHWC = ("NHWC", "HWIO", "NHWC")
 
@@ -109,7 +110,7 @@ EAGER = {i for i in FIRST if _op_name(i) not in COMPOSED}
 
 def _first_fast(cases):
     """pytest params: each op's first case in the fast tier, its other shapes in the slow one."""
-    return [pytest.param(c, id=c.id, marks=() if c.id in FIRST else pytest.mark.slow) for c in cases]
+    return [pytest.param(c, id=c.id, marks=() if c.id in FIRST else slow()) for c in cases]
 
 
 def test_every_op_has_cases():
