@@ -14,7 +14,7 @@ import optax
 from flax import struct
 
 from borejax import losses
-from borejax.data.folders import IGNORE_LABEL
+from borejax.data import IGNORE_LABEL
 from borejax.models import DepthNet, PoseNet, SegNet, normalize_image
 
 PyTree = Any

@@ -12,6 +12,8 @@ the trainer receives plain numpy batches and worker processes stay light.
 
 from __future__ import annotations
 
+IGNORE_LABEL = 255  # the label pngs' value for unlabelled pixels (skipped by the teacher's loss)
+
 
 class DataError(ValueError):
     """Bad or missing input data; the message names the file and what was expected."""

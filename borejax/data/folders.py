@@ -32,7 +32,6 @@ from borejax.data import io as dio
 
 PSEUDO_DIR = "pseudo_depth"  # SC-DepthV3's own downloads call it "leres_depth"
 LABEL_DIR = "label"
-IGNORE_LABEL = 255  # the label pngs' value for unlabelled pixels
 DEPTH_DIR = "depth"
 NYU_PNG_SCALE = 5000.0  # uint16 / 5000 -> metres
 KITTI_PNG_SCALE = 256.0  # uint16 / 256 -> metres, 0 = no measurement
