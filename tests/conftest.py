@@ -12,7 +12,7 @@ from borejax import runtime
 # pytest is a program: it takes borejax's XLA:CPU flags as the CLIs do (before any test starts
 # JAX), so compiled tests run as the programs do. Quietly: they are the same every run.
 runtime.program_defaults(say=lambda line: None)
-# tools/benchlib (the bench sections and the PyTorch reference, benchlib.torchref) for the tests.
+# tools/benchlib (the bench sections) for the tests.
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / "tools"))
 
 # The `python -m borejax.train` runs in these tests are tiny and compile-bound, and compile slower

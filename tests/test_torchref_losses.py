@@ -1,4 +1,4 @@
-"""benchlib.torchref.losses: the PyTorch reference losses against the SC-Depth fixture
+"""tests.reference.losses: the PyTorch reference losses against the SC-Depth fixture
 (golden/losses_sc_depth.npz) and against borejax's values and jax.grad.
 
 Fixture tolerances are those of tests/test_losses.py and tests/test_geometry.py for the same
@@ -16,7 +16,7 @@ import torch
 import torch.nn.functional as F
 
 from borejax import losses as L
-from benchlib.torchref import losses as T
+from tests.reference import losses as T
 
 
 def rel_err(a, b):

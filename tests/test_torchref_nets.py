@@ -1,13 +1,14 @@
-"""benchlib.torchref.nets (the official networks in plain PyTorch) against the golden fixtures."""
+"""tests.reference.nets (the official networks in plain PyTorch) against the golden fixtures."""
 
+import dataclasses
 import json
 
 import numpy as np
 import pytest
 import torch
 
-from borejax.models import layers
-from benchlib.torchref import nets
+from borejax.models import ENCODER_CONFIGS, MPViTConfig, encoder_config, layers
+from tests.reference import nets
 from tests.conftest import GOLDEN_DIR, load_golden
 
 DEPTH_FIXTURE = "depthnet_tiny_256x320.npz"
@@ -49,6 +50,16 @@ def test_normalize_constants_match_borejax():
     img = torch.rand(2, 3, 4, 5)
     want = np.asarray(layers.normalize_image(img.permute(0, 2, 3, 1).numpy())).transpose(0, 3, 1, 2)
     np.testing.assert_allclose(nets.normalize(img).numpy(), want, rtol=1e-6, atol=1e-6)
+
+
+def test_encoder_configs_are_borejax_sizes():
+    """The reference's encoder config has borejax's fields, so it builds every borejax size; its
+    defaults are borejax's MPViT-tiny and teacher."""
+    assert [f.name for f in dataclasses.fields(nets.EncoderConfig)] == [f.name for f in dataclasses.fields(MPViTConfig)]
+    assert dataclasses.asdict(nets.MPVIT_TINY) == dataclasses.asdict(encoder_config("mpvit_tiny"))
+    assert dataclasses.asdict(nets.MPVIT_TINY_MLP4) == dataclasses.asdict(encoder_config("mpvit_tiny_mlp4"))
+    for name, cfg in ENCODER_CONFIGS.items():
+        assert nets.EncoderConfig(**dataclasses.asdict(cfg)).feature_channels == cfg.feature_channels, name
 
 
 def test_load_golden_state_dict(depth_golden):
@@ -136,7 +147,7 @@ def test_networks_train(net):
 
 
 def test_teacher_mpvit_mlp4():
-    teacher = nets.MPViT(mlp_ratio=4).eval()
+    teacher = nets.MPViT(nets.MPVIT_TINY_MLP4).eval()
     fc1 = teacher.mhca_stages[1].mhca_blks[0].MHCA_layers[0].mlp.fc1
     assert tuple(fc1.weight.shape) == (4 * 96, 96)
     # MLP ratio 4 instead of 2: 2·C·(2C) more weights and 2C more biases per layer (paths × layers).

@@ -1,4 +1,4 @@
-"""The PyTorch stage-2 step (tools/benchlib/torchref/step.py, what `tools/bench.py torch` times) computes
+"""The PyTorch stage-2 step (tests/reference/step.py, what `tools/bench.py torch` times) computes
 borejax's step: from the same weights and batch, the same loss terms, gradients, BatchNorm
 statistics and Adam update, compared in float64 (see `both_steps`)."""
 
@@ -13,7 +13,7 @@ from flax import traverse_util
 
 from borejax import convert, losses, steps, train
 from borejax.models import DepthNet, PoseNet, SegNet, init_variables
-from benchlib.torchref import step as torch_step
+from tests.reference import step as torch_step
 
 H, W, B, R = 64, 96, 2, 2
 LR = 1e-4

@@ -43,8 +43,10 @@ def test_the_wheel_holds_every_file_the_code_reads(wheel):
     want |= {f"borejax/configs/{p.name}" for p in (REPO / "configs").glob("*.py")}
     want |= {"borejax/export/tensorrt_ops.txt"}  # the data files
     assert want - names == set()
-    # ... and nothing of the checkout's tests or bench tools (the PyTorch reference among them).
-    assert not [n for n in names if n.startswith(("tests/", "tools/", "configs/")) or "torchref" in n]
+    # ... and nothing else: the package and its metadata, none of the checkout's tests (the PyTorch
+    # reference, tests/reference, among them) or bench tools, at the top or inside the package.
+    assert {n.split("/")[0] for n in names} == {"borejax", "-".join(wheel.name.split("-")[:2]) + ".dist-info"}
+    assert not [n for n in names if {"tests", "benchlib", "reference"} & set(n.split("/"))]
     entry_points = next(n for n in names if n.endswith("entry_points.txt"))
     text = zipfile.ZipFile(wheel).read(entry_points).decode()
     assert all(f"{s} = borejax.cli:" in text for s in SCRIPTS), text

@@ -24,7 +24,8 @@ import subprocess
 import sys
 
 HERE = pathlib.Path(__file__).resolve().parent
-for path in (HERE, HERE.parent):  # benchlib, and borejax from a checkout without installing
+# benchlib; borejax from a checkout without installing; the PyTorch reference (tests/reference)
+for path in (HERE, HERE.parent):
     if str(path) not in sys.path:
         sys.path.insert(0, str(path))
 

@@ -1,4 +1,4 @@
-"""The official PyTorch DepthNet (tools/benchlib/torchref/nets.py) exported to ONNX as a PyTorch user
+"""The official PyTorch DepthNet (tests/reference/nets.py) exported to ONNX as a PyTorch user
 would export it, for timing beside borejax's graph in ONNX Runtime.
 
 ``torch.onnx.export`` with the TorchScript exporter (``dynamo=False``: the dynamo exporter needs
@@ -17,7 +17,7 @@ def export_depthnet(path: str | pathlib.Path, height: int, width: int, batch: in
     """Write the PyTorch DepthNet at (batch, 3, height, width) to `path`; returns the path."""
     import torch
 
-    from benchlib.torchref import nets
+    from tests.reference import nets
 
     torch.manual_seed(seed)
     model = nets.DepthNet().eval()

@@ -1,4 +1,4 @@
-"""Section `torch`: the stage-2 train step written in PyTorch (tools/benchlib/torchref: the official
+"""Section `torch`: the stage-2 train step written in PyTorch (tests/reference: the official
 networks, the same losses and Adam) against borejax's jitted step, on this machine, in one run.
 
   python tools/bench.py torch                       # 256x320 and 128x160, batch 4, 3 frames
@@ -22,7 +22,7 @@ import time
 
 from borejax import hostmem
 
-DESCRIPTION = "stage-2 train step in PyTorch (tools/benchlib/torchref) against borejax's, alternating subprocesses"
+DESCRIPTION = "stage-2 train step in PyTorch (tests/reference) against borejax's, alternating subprocesses"
 COLUMNS = [
     ("round", "round"),
     ("size", "input HxW"),
@@ -57,7 +57,7 @@ def measure(size: str, batch: int, iters: int) -> dict:
     import numpy as np
     import torch
 
-    from benchlib.torchref import step as torch_step
+    from tests.reference import step as torch_step
 
     h, w = (int(v) for v in size.split("x"))
     step, data = torch_step.build(h, w, batch)
@@ -130,7 +130,7 @@ def run(args) -> dict:
     notes = ["Each row is a fresh process. borejax's row is the `train` section's measurement (its first, "
              "compiling call is not timed: 'compile s' is its cold compile); PyTorch's first step "
              "is reported apart and not in the median.",
-             "The PyTorch step (tools/benchlib/torchref/step.py) is checked against borejax's by "
+             "The PyTorch step (tests/reference/step.py) is checked against borejax's by "
              "tests/test_torchref_step.py: same loss, gradient norm and Adam update from the same weights.",
              "PyTorch runs under glibc's malloc unless --torch-malloc says otherwise; borejax's step under "
              "jemalloc when the system has it, as `python -m borejax.train` runs (borejax/hostmem.py)."]

@@ -1,16 +1,19 @@
-"""The official BoRe-Depth networks in plain PyTorch: DepthNet (MPViT-tiny + EFAF decoder) and PoseNet.
+"""The official BoRe-Depth networks in plain PyTorch: DepthNet (MPViT + EFAF decoder) and PoseNet.
 
 Written from the architecture that borejax reproduces (borejax/models), with the official
 state_dict key names, so the official weights (and the golden fixtures in ../shared/golden) load
 with `load_state_dict(strict=True)`. This is the reference that borejax's train-step benchmark
 times: plain NCHW torch ops (grouped Conv2d for depthwise, Linear, LayerNorm, BatchNorm2d,
 F.interpolate), trainable, torch only. tests/test_torchref_nets.py pins it to the fixtures.
+The encoder takes an `EncoderConfig` with the fields of borejax's `MPViTConfig` (MPViT-tiny by
+default, the size of the fixtures and the benchmark), so that it builds any of borejax's sizes.
 
 Like borejax, the encoder has no DropPath: the benchmarked steps compute the same function.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -24,8 +27,30 @@ IMAGENET_STD = (0.229, 0.224, 0.225)
 
 LN_EPS = 1e-6  # the LayerNorms of the MPViT blocks; BatchNorm2d keeps torch's eps 1e-5, momentum 0.1
 
-MPVIT_TINY = dict(num_path=(2, 3, 3, 3), num_layers=(1, 2, 4, 1), embed_dims=(64, 96, 176, 216), num_heads=8)
-CRPE_WINDOW = {3: 2, 5: 3, 7: 3}  # window size → number of heads using it
+
+
+@dataclasses.dataclass(frozen=True)
+class EncoderConfig:
+    """One MPViT size: the fields of borejax.models.MPViTConfig (not imported, as above), so
+    `EncoderConfig(**dataclasses.asdict(borejax.models.encoder_config(name)))` builds borejax's `name`."""
+
+    num_path: tuple[int, ...] = (2, 3, 3, 3)
+    num_layers: tuple[int, ...] = (1, 2, 4, 1)
+    embed_dims: tuple[int, ...] = (64, 96, 176, 216)
+    mlp_ratio: int = 2
+    num_heads: int = 8
+    # window size → number of heads using it, for the convolutional relative position encoding
+    crpe_window: tuple[tuple[int, int], ...] = ((3, 2), (5, 3), (7, 3))
+
+    @property
+    def feature_channels(self) -> tuple[int, ...]:
+        """Channels of the 5 outputs: stem, then stages 0..3 (the last stage keeps its width)."""
+        d = self.embed_dims
+        return (d[0], d[1], d[2], d[3], d[3])
+
+
+MPVIT_TINY = EncoderConfig()  # DepthNet's encoder
+MPVIT_TINY_MLP4 = EncoderConfig(mlp_ratio=4)  # the semantic teacher's
 DECODER_CHANNELS = (16, 32, 64, 128, 256)  # fine → coarse
 POSE_SCALE = 0.01
 
@@ -132,7 +157,7 @@ class ConvRelPosEnc(nn.Module):
         super().__init__()
         self.conv_list = nn.ModuleList()
         self.channel_splits = []
-        for win, split in window.items():
+        for win, split in window:
             self.conv_list.append(nn.Conv2d(split * ch, split * ch, win, padding=win // 2, groups=split * ch))
             self.channel_splits.append(split * ch)
 
@@ -198,7 +223,7 @@ class MHCAEncoder(nn.Module):
     """One path: its layers share one cpe and one crpe (so the state dict lists them under each
     layer's names too)."""
 
-    def __init__(self, dim, num_layers, num_heads, mlp_ratio, crpe_window=CRPE_WINDOW):
+    def __init__(self, dim, num_layers, num_heads, mlp_ratio, crpe_window):
         super().__init__()
         self.cpe = ConvPosEnc(dim, 3)
         self.crpe = ConvRelPosEnc(dim // num_heads, num_heads, crpe_window)
@@ -231,10 +256,10 @@ class ResBlock(nn.Module):
 
 
 class MHCA_stage(nn.Module):
-    def __init__(self, embed_dim, out_embed_dim, num_layers, num_heads, mlp_ratio, num_path):
+    def __init__(self, embed_dim, out_embed_dim, num_layers, num_heads, mlp_ratio, num_path, crpe_window):
         super().__init__()
         self.mhca_blks = nn.ModuleList(
-            [MHCAEncoder(embed_dim, num_layers, num_heads, mlp_ratio) for _ in range(num_path)])
+            [MHCAEncoder(embed_dim, num_layers, num_heads, mlp_ratio, crpe_window) for _ in range(num_path)])
         self.InvRes = ResBlock(embed_dim)
         self.aggregate = Conv2d_BN(embed_dim * (num_path + 1), out_embed_dim, act_layer=nn.Hardswish)
 
@@ -245,22 +270,22 @@ class MHCA_stage(nn.Module):
 
 
 class MPViT(nn.Module):
-    """MPViT-tiny with BoRe-Depth's 5 outputs: the stem (stride 2), then stages 0..3 (strides
-    4..32), channels (64, 96, 176, 216, 216). `mlp_ratio` 2 for DepthNet's encoder, 4 for the
-    semantic teacher."""
+    """MPViT with BoRe-Depth's 5 outputs: the stem (stride 2), then stages 0..3 (strides 4..32),
+    channels `config.feature_channels` ((64, 96, 176, 216, 216) for MPViT-tiny). MLP ratio 2
+    for DepthNet's encoder (MPVIT_TINY), 4 for the semantic teacher (MPVIT_TINY_MLP4)."""
 
-    def __init__(self, mlp_ratio: int = 2):
+    def __init__(self, config: EncoderConfig = MPVIT_TINY):
         super().__init__()
-        cfg = MPVIT_TINY
-        dims, n = cfg["embed_dims"], len(cfg["embed_dims"])
+        self.config = cfg = config
+        dims, n = cfg.embed_dims, len(cfg.embed_dims)
         self.stem = nn.Sequential(
             Conv2d_BN(3, dims[0] // 2, 3, 2, 1, act_layer=nn.Hardswish),
             Conv2d_BN(dims[0] // 2, dims[0], 3, 1, 1, act_layer=nn.Hardswish),
         )
-        self.patch_embed_stages = nn.ModuleList([Patch_Embed_stage(dims[i], cfg["num_path"][i]) for i in range(n)])
+        self.patch_embed_stages = nn.ModuleList([Patch_Embed_stage(dims[i], cfg.num_path[i]) for i in range(n)])
         self.mhca_stages = nn.ModuleList([
-            MHCA_stage(dims[i], dims[min(i + 1, n - 1)], cfg["num_layers"][i], cfg["num_heads"], mlp_ratio,
-                       cfg["num_path"][i])
+            MHCA_stage(dims[i], dims[min(i + 1, n - 1)], cfg.num_layers[i], cfg.num_heads, cfg.mlp_ratio,
+                       cfg.num_path[i], cfg.crpe_window)
             for i in range(n)])
         self.apply(self._init_weights)
 
@@ -339,11 +364,11 @@ class DepthDecoder(nn.Module):
     """5 encoder features (strides 2..32) → depth (B, 1, H, W) at input resolution.
 
     List index `cnt` = 0..4 works at encoder scale 4 - cnt; `globalattentions[cnt]` enhances the
-    skip `features[3 - cnt]`. The fifth `globalattentions` (on 216 channels) is built, as in the
-    official code, but never used.
+    skip `features[3 - cnt]`. The fifth `globalattentions` (on the last stage's channels) is built,
+    as in the official code, but never used.
     """
 
-    def __init__(self, num_ch_enc=(64, 96, 176, 216, 216), num_ch_dec=DECODER_CHANNELS):
+    def __init__(self, num_ch_enc=MPVIT_TINY.feature_channels, num_ch_dec=DECODER_CHANNELS):
         super().__init__()
         self.globalattentions = nn.ModuleList([LocalAttention(num_ch_enc[3 - cnt]) for cnt in range(5)])
         self.deconvs = nn.ModuleList()
@@ -373,12 +398,13 @@ class DepthDecoder(nn.Module):
 
 
 class DepthNet(nn.Module):
-    """x (B, 3, H, W) ImageNet-normalised, H and W multiples of 32 → depth (B, 1, H, W)."""
+    """x (B, 3, H, W) ImageNet-normalised, H and W multiples of 32 → depth (B, 1, H, W);
+    `encoder`: the MPViT size."""
 
-    def __init__(self, mlp_ratio: int = 2):
+    def __init__(self, encoder: EncoderConfig = MPVIT_TINY):
         super().__init__()
-        self.encoder = MPViT(mlp_ratio)
-        self.decoder = DepthDecoder()
+        self.encoder = MPViT(encoder)
+        self.decoder = DepthDecoder(encoder.feature_channels)
 
     def forward(self, x, return_features: bool = False):
         features = self.encoder(x)

@@ -13,8 +13,8 @@ from __future__ import annotations
 
 import torch
 
-from benchlib.torchref import losses
-from benchlib.torchref.nets import MPViT, DepthNet, PoseNet, normalize
+from tests.reference import losses
+from tests.reference.nets import MPVIT_TINY, MPVIT_TINY_MLP4, DepthNet, EncoderConfig, MPViT, PoseNet, normalize
 
 
 class Stage2Step:
@@ -61,11 +61,13 @@ class Stage2Step:
         return {"loss": loss.item(), "grad_norm": grad_norm.item(), **{k: v.item() for k, v in terms.items()}}
 
 
-def build(height: int, width: int, batch: int, refs: int = 2, seed: int = 0, lr: float = 1e-4):
+def build(height: int, width: int, batch: int, refs: int = 2, seed: int = 0, lr: float = 1e-4,
+          encoder: EncoderConfig = MPVIT_TINY, teacher_encoder: EncoderConfig = MPVIT_TINY_MLP4):
     """Fresh networks (PyTorch's own initialisation, seeded), a teacher, the step and a random
-    batch like `tools/benchlib/train.py`'s: (step, batch)."""
+    batch like `tools/benchlib/train.py`'s: (step, batch). `encoder` and `teacher_encoder`: the
+    MPViT sizes of DepthNet and of the teacher (the official ones by default)."""
     torch.manual_seed(seed)
-    depth_net, pose_net, teacher = DepthNet(), PoseNet(), MPViT(mlp_ratio=4)
+    depth_net, pose_net, teacher = DepthNet(encoder), PoseNet(), MPViT(teacher_encoder)
     g = torch.Generator().manual_seed(seed)
     K = torch.tensor([[0.8 * width, 0, width / 2], [0, 0.8 * width, height / 2], [0, 0, 1]]).expand(batch, 3, 3)
     data = {

@@ -1,0 +1,1 @@
+"""The official BoRe-Depth networks and SC-Depth's losses in plain PyTorch (needs the `torch` extra): the reference that tests/test_torchref_*.py pin to borejax and that `tools/bench.py torch` times against borejax's train step. Nothing in borejax imports this package, and the wheel holds none of tests/."""

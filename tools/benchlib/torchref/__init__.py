@@ -1,1 +1,0 @@
-"""The official BoRe-Depth networks and SC-Depth's losses in plain PyTorch (needs the `torch` extra): the reference that `tools/bench.py torch` times against borejax's train step. Nothing in borejax imports this package."""
