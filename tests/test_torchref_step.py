@@ -1,8 +1,12 @@
 """The PyTorch stage-2 step (tests/reference/step.py, what `tools/bench.py torch` times) computes
 borejax's step: from the same weights and batch, the same loss terms, gradients, BatchNorm
-statistics and Adam update, compared in float64 (see `both_steps`)."""
+statistics and Adam update, compared in float64 (see `both_steps`). On the smoke config's
+networks (mpvit_micro DepthNet and teacher): MPViT-tiny's layers, fewer and narrower, so less to
+compile; the published architecture's parity is tests/test_torchref_nets.py's and the model tests'."""
 
 from __future__ import annotations
+
+import dataclasses
 
 import jax
 import jax.numpy as jnp
@@ -12,19 +16,18 @@ import torch
 from flax import traverse_util
 
 from borejax import convert, losses, steps, train
-from borejax.models import DepthNet, PoseNet, SegNet, init_variables
+from borejax.configs import smoke
+from borejax.models import DepthNet, PoseNet, SegNet, encoder_config, init_variables
+from tests.reference import nets as torch_nets
 from tests.reference import step as torch_step
 
-H, W, B, R = 64, 96, 2, 2
+CFG = smoke.get_config()
+H, W, B, R = CFG.data.height, CFG.data.width, CFG.batch_size, 2
 LR = 1e-4
-# One worker builds the module fixture (a 2-minute compile of the jitted step) for all three tests;
-# the slow tier (`-m "not slow"` leaves it out; tests/test_torchref_losses.py and _nets.py stay).
+# One worker builds the module fixture (the float64 step's compile, most of the module's time) for
+# all three tests; the slow tier (`-m "not slow"` leaves it out; tests/test_torchref_losses.py and
+# _nets.py stay).
 pytestmark = [pytest.mark.xdist_group("torchref_step"), pytest.mark.slow]
-
-
-class _Cfg:  # the fields train.make_optimizer reads
-    class optim:
-        b1, b2 = 0.9, 0.999
 
 
 def _flat(tree) -> dict:
@@ -44,14 +47,18 @@ def _randomise_bn(*nets, seed=5):
 def _to_borejax(state_dict: dict, model: str) -> dict:
     # Copies: .numpy() shares the tensor's memory, which the optimizer then updates in place.
     return convert.from_torch({k: v.detach().numpy().copy() for k, v in state_dict.items()}, model,
-                              dtype=np.float64)
+                              encoder=CFG.model.encoder, dtype=np.float64)
+
+
+def _torch_encoder(name: str) -> torch_nets.EncoderConfig:
+    return torch_nets.EncoderConfig(**dataclasses.asdict(encoder_config(name)))
 
 
 def _vanishing_floor(grads: dict) -> dict:
     """Per network, the gradient size below which a leaf is zero but for rounding: 1e-9 of the
-    network's largest gradient (in float64 they are ~1e-18 of it, the smallest real ones 1e-5).
-    Such leaves are the biases added right before a training-mode BatchNorm, which removes any
-    per-channel constant."""
+    network's largest gradient (in float64 they are ~1e-17 of it, the smallest real ones 1e-5).
+    Such leaves are biases whose only effect is a per-channel constant ahead of a training-mode
+    BatchNorm (directly or through a 1x1 conv), which removes it."""
     return {net: 1e-9 * max(np.max(np.abs(w)) for k, w in grads.items() if k.startswith(net + "/"))
             for net in ("depth", "pose")}
 
@@ -82,16 +89,17 @@ def both_steps():
     ~5e-8 (the float32 constants both keep, e.g. GELU's sqrt(1/2)), which is what the tolerances
     below check with margin. The fast CPU kernels (shifted sums, the written-out VJPs) run the
     same code in float64."""
-    step, data = torch_step.build(H, W, B, refs=R, seed=0, lr=LR)
+    step, data = torch_step.build(H, W, B, refs=R, seed=0, lr=LR, encoder=_torch_encoder(CFG.model.encoder),
+                                  teacher_encoder=_torch_encoder(CFG.model.teacher_encoder))
     _randomise_bn(step.depth_net, step.pose_net, step.teacher)
     dv = _to_borejax(step.depth_net.state_dict(), "depthnet")
     pv = _to_borejax(step.pose_net.state_dict(), "posenet")
-    tv = _to_borejax(step.teacher.state_dict(), "segnet_encoder")
+    tv = _to_borejax(step.teacher.state_dict(), CFG.model.teacher_encoder)
     for net in (step.depth_net, step.pose_net, step.teacher):
         net.double()
     data = {k: v.double() for k, v in data.items()}
 
-    teacher = SegNet(num_classes=7)
+    teacher = SegNet(num_classes=CFG.model.num_classes, encoder=CFG.model.teacher_encoder)
     teacher_vars = init_variables(teacher, 1, jax.ShapeDtypeStruct((1, H, W, 3), jnp.float32), train=False)
     teacher_vars = _float64({"params": {**teacher_vars["params"], "encoder": tv["params"]},
                              "batch_stats": {**teacher_vars["batch_stats"], "encoder": tv["batch_stats"]}})
@@ -104,12 +112,13 @@ def both_steps():
         "pseudo_depth": data["pseudo_depth"].permute(0, 2, 3, 1).numpy(),
     }
     with jax.enable_x64(True):  # scoped: this module's arrays only, not the worker's other tests
-        state = steps.TrainState.create(params, stats, train.make_optimizer(LR, _Cfg))
-        jax_step = jax.jit(steps.make_depth_step(DepthNet(), PoseNet(), losses.LossWeights(), teacher))
+        state = steps.TrainState.create(params, stats, train.make_optimizer(LR, CFG))
+        jax_step = jax.jit(steps.make_depth_step(DepthNet(encoder=CFG.model.encoder), PoseNet(), losses.LossWeights(),
+                                                 teacher))
         new_state, jax_metrics = jax_step(state, batch, jax.random.PRNGKey(0), teacher_vars)
         assert new_state.params["pose"]["decoder"]["convs_pose_2"]["kernel"].dtype == jnp.float64
         # optax's first Adam moment after one step is (1 - b1)·g: borejax's gradient.
-        jax_grads = _float64(jax.tree_util.tree_map(lambda m: m / (1 - _Cfg.optim.b1),
+        jax_grads = _float64(jax.tree_util.tree_map(lambda m: m / (1 - CFG.optim.b1),
                                                     new_state.opt_state.inner_state[0].mu))
         jax_metrics = {k: float(v) for k, v in jax_metrics.items()}
         jax_after = {"params": _float64(new_state.params), "batch_stats": _float64(new_state.batch_stats)}
@@ -150,7 +159,7 @@ def test_same_gradients_leaf_by_leaf(both_steps):
             continue
         worst[k] = np.max(np.abs(got[k] - w)) / scale
     assert len(vanishing) < 0.05 * len(want), vanishing
-    bad = {k: v for k, v in worst.items() if v > 1e-6}  # ~7e-8 measured: float32 constants
+    bad = {k: v for k, v in worst.items() if v > 1e-6}  # ~2e-8 measured: float32 constants
     assert not bad, sorted(bad.items(), key=lambda kv: -kv[1])[:10]
 
 
