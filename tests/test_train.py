@@ -264,14 +264,12 @@ def test_learning_rate_is_state_not_a_compiled_constant(tmp_path):
     import orbax.checkpoint as ocp
 
     from borejax import steps, train
+    from borejax.configs import smoke
 
-    class Cfg:
-        class optim:
-            b1, b2 = 0.9, 0.999
-
+    cfg = smoke.get_config()  # its optimizer fields (Adam's betas)
     params = {"w": jnp.arange(6.0).reshape(2, 3), "b": jnp.ones(3)}
     grads = jax.tree_util.tree_map(lambda x: 0.5 * x + 1.0, params)
-    fresh = {lr: steps.TrainState.create(params, {}, train.make_optimizer(lr, Cfg)) for lr in (1e-4, 1e30)}
+    fresh = {lr: steps.TrainState.create(params, {}, train.make_optimizer(lr, cfg)) for lr in (1e-4, 1e30)}
     update = jax.jit(lambda s, g: s.apply_gradients(g, {}))
     texts = {lr: update.lower(s, grads).as_text() for lr, s in fresh.items()}
     assert texts[1e-4] == texts[1e30]
@@ -521,7 +519,7 @@ def test_stage1_starts_from_encoder_only_checkpoints(tmp_path):
     from borejax import checkpoint, train
     from borejax.models import MPViT, encoder_config, init_variables
     from borejax.models.posenet import ResnetEncoder
-    from tests.train_step_case import _Cfg
+    from tests.train_step_case import config
 
     mpvit = init_variables(MPViT(encoder_config("mpvit_micro")), 5, jax.ShapeDtypeStruct((1, 64, 64, 3), jnp.float32),
                            train=False)
@@ -529,14 +527,11 @@ def test_stage1_starts_from_encoder_only_checkpoints(tmp_path):
     enc_dir = checkpoint.save_variables(tmp_path / "mpvit", mpvit, {"model": "mpvit_micro", "encoder": "mpvit_micro"})
     pose_dir = checkpoint.save_variables(tmp_path / "resnet", resnet, {"model": "posenet_encoder"})
 
-    class Model(_Cfg.model):
-        init_depth, init_pose = str(enc_dir), str(pose_dir)
+    cfg = config()
+    cfg.model.init_depth, cfg.model.init_pose = str(enc_dir), str(pose_dir)
 
-    class Cfg(_Cfg):
-        model = Model
-
-    _, _, fresh_params, fresh_stats = train.init_depth_pose(_Cfg, 0, 64, 64)
-    _, _, params, stats = train.init_depth_pose(Cfg, 0, 64, 64)
+    _, _, fresh_params, fresh_stats = train.init_depth_pose(config(), 0, 64, 64)
+    _, _, params, stats = train.init_depth_pose(cfg, 0, 64, 64)
     leaves = jax.tree_util.tree_leaves
     for got, want in ((params["depth"]["encoder"], mpvit["params"]), (stats["depth"]["encoder"], mpvit["batch_stats"]),
                       (params["pose"]["encoder"], resnet["params"]), (stats["pose"]["encoder"], resnet["batch_stats"]),
@@ -553,9 +548,9 @@ def test_stage1_starts_from_encoder_only_checkpoints(tmp_path):
     first = sorted(bad["params"])[0]
     bad["params"][first] = jax.tree_util.tree_map(lambda x: np.zeros((1,) + np.shape(x)), bad["params"][first])
     bad_dir = checkpoint.save_variables(tmp_path / "bad", bad, {"model": "mpvit_micro", "encoder": "mpvit_micro"})
-    Model.init_depth = str(bad_dir)
+    cfg.model.init_depth = str(bad_dir)
     with pytest.raises(train.TrainingError, match=str(bad_dir)):
-        train.init_depth_pose(Cfg, 0, 64, 64)
+        train.init_depth_pose(cfg, 0, 64, 64)
 
     # a SegNet (a teacher stage's best) with the depth encoder's architecture starts it
     from borejax.models import SegNet
@@ -563,14 +558,14 @@ def test_stage1_starts_from_encoder_only_checkpoints(tmp_path):
                          jax.ShapeDtypeStruct((1, 64, 64, 3), jnp.float32), train=False)
     seg_dir = checkpoint.save_variables(tmp_path / "seg", seg, {"model": "segnet", "encoder": "mpvit_micro",
                                                                 "num_classes": 7})
-    Model.init_depth = str(seg_dir)
-    _, _, params, stats = train.init_depth_pose(Cfg, 0, 64, 64)
+    cfg.model.init_depth = str(seg_dir)
+    _, _, params, stats = train.init_depth_pose(cfg, 0, 64, 64)
     for got, want in ((params["depth"]["encoder"], seg["params"]["encoder"]),
                       (stats["depth"]["encoder"], seg["batch_stats"]["encoder"]),
                       (params["depth"]["decoder"], fresh_params["depth"]["decoder"])):
         _assert_same_tree(got, want)
     # ... and one with another encoder is refused, naming the flag that trains a matching one
     other = checkpoint.save_variables(tmp_path / "seg4", seg, {"model": "segnet", "encoder": "mpvit_tiny_mlp4"})
-    Model.init_depth = str(other)
+    cfg.model.init_depth = str(other)
     with pytest.raises(train.TrainingError, match="teacher_encoder=mpvit_micro"):
-        train.init_depth_pose(Cfg, 0, 64, 64)
+        train.init_depth_pose(cfg, 0, 64, 64)

@@ -45,11 +45,12 @@ def run_one_step(case: dict, devices, shard: tuple[int, int] = (0, 1), float64: 
 
     from borejax import losses, steps, train
 
-    depth_net, pose_net, params, stats = train.init_depth_pose(_Cfg, 0, HEIGHT, WIDTH)
+    cfg = config()
+    depth_net, pose_net, params, stats = train.init_depth_pose(cfg, 0, HEIGHT, WIDTH)
     if float64:
         params, stats = (jax.tree_util.tree_map(lambda x: np.asarray(x, np.float64), t) for t in (params, stats))
         case = {k: v.astype(np.float64) for k, v in case.items()}
-    state = steps.TrainState.create(params, stats, train.make_optimizer(1e-4, _Cfg))
+    state = steps.TrainState.create(params, stats, train.make_optimizer(1e-4, cfg))
     step = train.ShardedStep(steps.make_depth_step(depth_net, pose_net, losses.LossWeights()), train.make_mesh(devices))
     local = _process_slice(case, shard)
     state, metrics = step(step.put_replicated(state), step.put_batch(local), jax.random.PRNGKey(1), None)
@@ -85,17 +86,9 @@ def run_reduction_step(case: dict, devices, shard: tuple[int, int] = (0, 1)) -> 
     return [float(x) for x in np.concatenate([out["means"], out["squares"], state["w"]])]
 
 
-class _Optim:
-    b1, b2 = 0.9, 0.999
+def config():
+    """The networks and optimizer of these steps: configs/smoke.py's (mpvit_micro, random
+    initialisation, the fast CPU ops, Adam's default betas)."""
+    from borejax.configs import smoke
 
-
-class _Model:
-    encoder = "mpvit_micro"
-    init_depth = ""
-    init_pose = ""
-    fast_cpu_ops = True
-
-
-class _Cfg:
-    model = _Model
-    optim = _Optim
+    return smoke.get_config()
