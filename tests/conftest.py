@@ -30,7 +30,7 @@ pathlib.Path(os.environ["JAX_COMPILATION_CACHE_DIR"]).mkdir(parents=True, exist_
 # pytest is a program: it takes borejax's XLA:CPU flags as the CLIs do (before any test starts
 # JAX), so compiled tests run as the programs do. Quietly: they are the same every run.
 runtime.program_defaults(say=lambda line: None)
-# tools/benchlib (the bench sections and the PyTorch reference, benchlib.torchref) for the tests.
+# tools/benchlib (the bench sections) for the tests.
 sys.path.insert(0, str(REPO / "tools"))
 
 # The `python -m borejax.train` runs in these tests are tiny and compile-bound, and compile slower
