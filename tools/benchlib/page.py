@@ -89,7 +89,8 @@ def _rows_run(d: dict) -> list[tuple[str, str]]:
 
 def _rows_suite(d: dict) -> list[tuple[str, str]]:
     names = {"fast": 'test suite, fast tier (`-m "not slow"`, 2 workers)', "all": "test suite, everything (CI, 2 workers)"}
-    return [(names.get(r["tier"], r["tier"]), f"{r['seconds'] / 60:.1f} min ({r['result']})") for r in d["rows"]]
+    return [(names.get(r["tier"], r["tier"]) + (f", {r['cache']} compilation cache" if r.get("cache") else ""),
+             f"{r['seconds'] / 60:.1f} min ({r['result']})") for r in d["rows"]]
 
 
 def _rows_infer(d: dict) -> list[tuple[str, str]]:
