@@ -110,28 +110,32 @@ def _elements(call: Call, op_set) -> int:
 
 
 def _programs(call: Call, op_set, backward: bool):
+    """(jitted program, its extra arguments): the cotangents are arguments too, since a constant
+    one would let XLA fold part of the backward pass away at compile time."""
     fn = call.bind(op_set)
     if not backward:
-        return jax.jit(fn)
+        return jax.jit(fn), []
     outs = jax.eval_shape(fn, *call.arrays())
     cts = jax.tree.map(lambda a: jnp.asarray(np.random.default_rng(1).standard_normal(a.shape), a.dtype), outs)
 
-    def forward_backward(*arrays):
+    def forward_backward(cts, *arrays):
         y, vjp = jax.vjp(fn, *arrays)
         return y, vjp(cts)
-    return jax.jit(forward_backward)
+    return jax.jit(forward_backward), [cts]
 
 
 def _interleaved(programs: dict, args: list, rounds: int, warmup: int) -> dict[str, float]:
-    """Median ms of each program, one call each per round, the order reversed every other round."""
-    for fn in programs.values():
+    """Median ms of each (program, extra arguments), one call each per round, the order reversed
+    every other round."""
+    for fn, extra in programs.values():
         for _ in range(warmup):
-            common.block(fn(*args))
+            common.block(fn(*extra, *args))
     times: dict[str, list[float]] = {k: [] for k in programs}
     for r in range(rounds):
         for k in (list(programs) if r % 2 == 0 else list(programs)[::-1]):
+            fn, extra = programs[k]
             start = time.perf_counter()
-            common.block(programs[k](*args))
+            common.block(fn(*extra, *args))
             times[k].append((time.perf_counter() - start) * 1e3)
     return {k: statistics.median(v) for k, v in times.items()}
 
