@@ -50,6 +50,8 @@ from typing import Any, Iterator, Sequence
 import numpy as np
 
 from borejax import input_size
+from borejax_deploy.estimator import backproject
+from borejax_deploy.prepare import crop_intrinsics, input_box, network_input, resize_back
 
 VIDEO_EXTENSIONS = (".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v")
 DEFAULT_HEIGHT, DEFAULT_WIDTH = 256, 320
@@ -120,38 +122,14 @@ def depth_forward():
 
     ``images`` (B, H, W, 3) float32 RGB in [0, 1], ``depth`` (B, H, W, 1). The model is a static
     argument (flax modules hash by their fields), the variables a traced one: every caller with
-    the same model and shapes reuses one compilation.
+    the same model and shapes reuses one compilation (:func:`borejax.predict.new_forward`'s program).
     """
     global _FORWARD
     if _FORWARD is None:
-        import jax
+        from borejax.predict import new_forward
 
-        from borejax.models import normalize_image
-
-        def apply(model, variables, images):
-            return model.apply(variables, normalize_image(images))
-
-        _FORWARD = jax.jit(apply, static_argnums=0)
+        _FORWARD = new_forward()
     return _FORWARD
-
-
-def input_box(image: np.ndarray, height: int, width: int, crop: bool) -> tuple[int, int, int, int]:
-    """(y0, x0, h, w) of the part of ``image`` the network sees: all of it, or with ``crop`` its
-    largest centred window of the network's aspect ratio."""
-    if crop:
-        from borejax.data import transforms
-
-        return transforms.centre_crop_box(*image.shape[:2], height, width)
-    return (0, 0, *image.shape[:2])
-
-
-def network_input(image: np.ndarray, height: int, width: int, crop: bool = False) -> np.ndarray:
-    """An RGB uint8 frame as the network takes it: (height, width, 3) float32 in [0, 1], cut to
-    :func:`input_box` and resized (area when shrinking, bilinear when enlarging)."""
-    from borejax.data import transforms
-
-    y0, x0, h, w = input_box(image, height, width, crop)
-    return transforms.resize(image[y0:y0 + h, x0:x0 + w], height, width).astype(np.float32) / np.float32(255.0)
 
 
 def make_predictor(model: Any, variables: Any):
@@ -184,18 +162,6 @@ def intrinsics_from_fov(fov_deg: float, height: int, width: int) -> np.ndarray:
     f = 0.5 * width / math.tan(math.radians(fov_deg) / 2.0)
     # Pixel centres at integer coordinates: the image centre is at ((W-1)/2, (H-1)/2).
     return np.array([[f, 0.0, (width - 1) / 2.0], [0.0, f, (height - 1) / 2.0], [0.0, 0.0, 1.0]])
-
-
-def backproject(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
-    """(H, W) depth → (H, W, 3) camera points: pixel (u, v) ↦ ((u−cx)·z/fx, (v−cy)·z/fy, z),
-    with the skew term of K honoured."""
-    h, w = depth.shape
-    v, u = np.mgrid[0:h, 0:w].astype(np.float64)
-    fx, s, cx, fy, cy = K[0, 0], K[0, 1], K[0, 2], K[1, 1], K[1, 2]
-    y = (v - cy) / fy
-    x = (u - cx - s * y) / fx
-    z = depth.astype(np.float64)
-    return np.stack([x * z, y * z, z], axis=-1)
 
 
 def write_ply(path: pathlib.Path, points: np.ndarray, colors: np.ndarray) -> None:
@@ -350,11 +316,9 @@ def run_inference(
     the input) and with ``npy`` one ``_depth.npy`` stack; ``frames`` (default: True for images,
     False for a video) writes the per-frame files. Returns the names of the processed frames.
     """
-    import cv2
     from tqdm import tqdm
 
     from borejax import viz
-    from borejax.data import transforms
 
     output = pathlib.Path(output)
     source = pathlib.Path(input_path)
@@ -380,8 +344,7 @@ def run_inference(
             for k, (name, full) in enumerate(batch):
                 y0, x0, h, w = boxes[k]
                 img = full[y0:y0 + h, x0:x0 + w]
-                depth = cv2.resize(np.ascontiguousarray(depth_net[k], np.float32), (w, h),
-                                   interpolation=cv2.INTER_LINEAR)
+                depth = resize_back(depth_net[k], boxes[k])
                 if clip is not None:
                     clip.add(img, depth)
                 if frames:
@@ -391,7 +354,7 @@ def run_inference(
                     _imwrite(stage / f"{name}_color.png", color_rgb[:, :, ::-1])  # cv2 writes BGR
                 if ply:
                     K_img = K if K is not None else intrinsics_from_fov(fov, *full.shape[:2])
-                    K_img = transforms.crop_intrinsics(K_img, x0, y0)  # K of the window
+                    K_img = crop_intrinsics(K_img, x0, y0)  # K of the window
                     write_ply(stage / f"{name}.ply", backproject(depth, K_img), img)
                 names.append(name)
             bar.update(len(batch))

@@ -44,10 +44,15 @@ def test_the_wheel_holds_every_file_the_code_reads(wheel):
     want = {f"borejax/{p.relative_to(REPO / 'borejax')}" for p in (REPO / "borejax").rglob("*.py")}
     want |= {f"borejax/configs/{p.name}" for p in (REPO / "configs").glob("*.py")}
     want |= {"borejax/export/tensorrt_ops.txt"}  # the data files
+    # ... and the board package's modules, which borejax imports, under borejax_deploy/ ...
+    deploy = REPO / "deploy" / "borejax_deploy"
+    want |= {f"borejax_deploy/{p.relative_to(deploy)}" for p in deploy.rglob("*.py")}
     assert want - names == set()
-    # ... and nothing else: the package and its metadata, none of the checkout's tests (the PyTorch
+    # ... and nothing else: the packages and their metadata, none of the checkout's tests (the PyTorch
     # reference, tests/reference, among them) or bench tools, at the top or inside the package.
-    assert {n.split("/")[0] for n in names} == {"borejax", "-".join(wheel.name.split("-")[:2]) + ".dist-info"}
+    assert {n.split("/")[0] for n in names} == {"borejax", "borejax_deploy",
+                                                "-".join(wheel.name.split("-")[:2]) + ".dist-info"}
+    assert {n for n in names if n.startswith("borejax_deploy/")} == {n for n in want if n.startswith("borejax_deploy/")}
     assert not [n for n in names if {"tests", "benchlib", "reference"} & set(n.split("/"))]
     entry_points = next(n for n in names if n.endswith("entry_points.txt"))
     text = zipfile.ZipFile(wheel).read(entry_points).decode()
@@ -69,8 +74,10 @@ def test_installed_commands_run_from_any_folder(wheel, tmp_path):
 
     # The package, not the checkout: and importing it leaves XLA_FLAGS as it was.
     probe = ("import os, borejax; f = os.environ.get('XLA_FLAGS'); import borejax.models, borejax.train; "
-             "assert os.environ.get('XLA_FLAGS') == f; print(borejax.__file__)")
-    assert str(venv) in _run([py, "-c", probe], cwd=work, env=env).stdout
+             "assert os.environ.get('XLA_FLAGS') == f; import borejax_deploy; "
+             "print(borejax.__file__); print(borejax_deploy.__file__)")
+    printed = _run([py, "-c", probe], cwd=work, env=env).stdout.splitlines()
+    assert len(printed) == 2 and all(str(venv) in line for line in printed), printed
     # Every shipped config by name, and a user's own file by path.
     names = ("default", "smoke", "nyu", "kitti", "teacher", "stage1", "stage2")
     _run([py, "-c", f"from borejax import train; [train.load_config_file(n) for n in {names!r}]"], cwd=work, env=env)

@@ -38,6 +38,7 @@ import numpy as np
 from borejax.data import DataError
 from borejax.data import folders, testsets, transforms
 from borejax.data import io as dio
+from borejax_deploy import prepare
 
 
 class TrainLoader:
@@ -256,7 +257,7 @@ def eval_batches(root, split: str, *, height: int, width: int, batch_size: int, 
 
     for item in items:
         data = item.load()
-        img = transforms.resize(data["img"], height, width).astype(np.float32) / np.float32(255.0)
+        img = prepare.network_input(data["img"], height, width)  # as infer and the deployed predictor
         entry = {"img": img, "depth": data["depth"].astype(np.float32), "name": data["name"]}
         if "edges" in data:
             entry["edges"] = data["edges"]

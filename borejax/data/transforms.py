@@ -17,8 +17,13 @@ from __future__ import annotations
 import dataclasses
 from typing import Sequence
 
-import cv2
 import numpy as np
+
+# One body for the crop window, the resize and the K of a crop: the deployed predictor's.
+from borejax_deploy.prepare import centre_crop_box, crop_intrinsics, resize
+
+__all__ = ["SCALE_RANGE", "Augment", "sample_augment", "scale_intrinsics", "crop_intrinsics", "centre_crop_box",
+           "flip_intrinsics", "resize", "transform_sample"]
 
 SCALE_RANGE = (1.0, 1.15)
 
@@ -54,43 +59,12 @@ def scale_intrinsics(K: np.ndarray, sx: float, sy: float) -> np.ndarray:
     return K
 
 
-def crop_intrinsics(K: np.ndarray, x0: int, y0: int) -> np.ndarray:
-    K = np.array(K, dtype=np.float64)
-    K[0, 2] -= x0
-    K[1, 2] -= y0
-    return K
-
-
-def centre_crop_box(h0: int, w0: int, height: int, width: int) -> tuple[int, int, int, int]:
-    """(y0, x0, h, w): the largest centred window of an h0 x w0 image with the aspect ratio of
-    height x width (so that resizing it to height x width keeps pixels square)."""
-    if w0 * height > h0 * width:  # wider than the output: cut the sides
-        h, w = h0, min(w0, round(h0 * width / height))
-    else:
-        h, w = min(h0, round(w0 * height / width)), w0
-    return (h0 - h) // 2, (w0 - w) // 2, h, w
-
-
 def flip_intrinsics(K: np.ndarray, width: int) -> np.ndarray:
     """K after mirroring a `width`-wide image left-right (u -> W - 1 - u)."""
     K = np.array(K, dtype=np.float64)
     K[0, 2] = width - 1 - K[0, 2]
     K[0, 1] = -K[0, 1]
     return K
-
-
-def resize(array: np.ndarray, height: int, width: int, nearest: bool = False) -> np.ndarray:
-    """Resize an (H, W) or (H, W, C) array to (height, width)."""
-    h, w = array.shape[:2]
-    if (h, w) == (height, width):
-        return array
-    if nearest:
-        interp = cv2.INTER_NEAREST_EXACT
-    elif height <= h and width <= w:
-        interp = cv2.INTER_AREA
-    else:
-        interp = cv2.INTER_LINEAR
-    return cv2.resize(array, (width, height), interpolation=interp)
 
 
 def transform_sample(images: Sequence[np.ndarray], K: np.ndarray, height: int, width: int,
