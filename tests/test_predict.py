@@ -26,7 +26,7 @@ from borejax.predict import DepthEstimator
 from borejax_deploy import estimator as deploy_estimator
 from borejax_deploy import prepare
 from tests.marks import slow
-from tests.test_infer import ENCODER, H, W, _rgb
+from tests.test_infer import H, W, _rgb
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 RTOL = 1e-4  # the export's parity bound (borejax.export.onnx.export_depthnet's rtol)
@@ -112,6 +112,8 @@ def test_predict_batch_is_predict_of_each_frame(jax_estimator):
     assert [d.shape for d in batch] == [(70, 100), (48, 64)]
     for frame, depth in zip(frames, batch):
         np.testing.assert_allclose(depth, jax_estimator.predict(frame), rtol=1e-5)
+    # The estimator's own forward, compiled once per batch size (1 and 2 here), not infer's global one.
+    assert jax_estimator._forward is not infer.depth_forward() and jax_estimator._forward._cache_size() == 2
     assert jax_estimator.predict_batch([]) == []
     with pytest.raises(ValueError, match="frame 1: expected an RGB uint8"):
         jax_estimator.predict_batch([frames[0], frames[1].astype(np.float32)])
