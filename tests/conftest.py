@@ -15,6 +15,7 @@ import os
 import pathlib
 import shutil
 import sys
+import typing
 
 import numpy as np
 import pytest
@@ -137,21 +138,27 @@ def micro_checkpoint(tmp_path_factory) -> pathlib.Path:
     return made_once(tmp_path_factory, "micro_ckpt", lambda d: make_checkpoint(d / "ckpt")) / "ckpt"
 
 
-@pytest.fixture(scope="session")
-def golden_depthnet(golden) -> tuple[dict, dict]:
-    """The official DepthNet fixture (256x320) and its weights as borejax variables."""
+class GoldenNet(typing.NamedTuple):
+    data: dict  # the fixture's arrays
+    state_dict: dict  # its `state_dict/<torch key>` entries, by torch key
+    variables: dict  # the state dict converted to borejax variables
+
+
+def _golden_net(name: str, model: str) -> GoldenNet:
     from borejax import convert
 
-    data = golden("depthnet_tiny_256x320.npz")
+    data = load_golden(name)
     sd = {k[len("state_dict/"):]: v for k, v in data.items() if k.startswith("state_dict/")}
-    return data, convert.from_torch(sd, "depthnet")
+    return GoldenNet(data, sd, convert.from_torch(sd, model))
 
 
 @pytest.fixture(scope="session")
-def golden_posenet(golden) -> tuple[dict, dict]:
-    """The official PoseNet fixture (256x320) and its weights as borejax variables."""
-    from borejax import convert
+def golden_depthnet() -> GoldenNet:
+    """The official DepthNet fixture (256x320), its state dict and its borejax variables."""
+    return _golden_net("depthnet_tiny_256x320.npz", "depthnet")
 
-    data = golden("posenet_r18_256x320.npz")
-    sd = {k[len("state_dict/"):]: v for k, v in data.items() if k.startswith("state_dict/")}
-    return data, convert.from_torch(sd, "posenet")
+
+@pytest.fixture(scope="session")
+def golden_posenet() -> GoldenNet:
+    """The official PoseNet fixture (256x320), its state dict and its borejax variables."""
+    return _golden_net("posenet_r18_256x320.npz", "posenet")

@@ -19,10 +19,6 @@ ROOT = pathlib.Path(__file__).resolve().parents[1]
 CLI = ROOT / "tools" / "convert_checkpoint.py"
 
 
-def state_dict_of(data):
-    return {k[len("state_dict/"):]: v for k, v in data.items() if k.startswith("state_dict/")}
-
-
 def trees_equal(a, b):
     return jax.tree.structure(a) == jax.tree.structure(b) and all(
         np.array_equal(x, y) for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)))
@@ -51,22 +47,22 @@ def run_cli(*args):
 
 @pytest.fixture(scope="module")
 def depth_sd(golden_depthnet):
-    return state_dict_of(golden_depthnet[0])
+    return golden_depthnet.state_dict
 
 
 @pytest.fixture(scope="module")
 def pose_sd(golden_posenet):
-    return state_dict_of(golden_posenet[0])
+    return golden_posenet.state_dict
 
 
 @pytest.fixture(scope="module")
 def depth_vars(golden_depthnet):
-    return golden_depthnet[1]
+    return golden_depthnet.variables
 
 
 @pytest.fixture(scope="module")
 def pose_vars(golden_posenet):
-    return golden_posenet[1]
+    return golden_posenet.variables
 
 
 # --- rules and errors --------------------------------------------------------------------------

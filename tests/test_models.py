@@ -47,12 +47,12 @@ def n_params(variables):
 
 @pytest.fixture(scope="module")
 def depth_golden(golden_depthnet):
-    return golden_depthnet[0]
+    return golden_depthnet.data
 
 
 @pytest.fixture(scope="module")
 def depth_vars(golden_depthnet):
-    return golden_depthnet[1]
+    return golden_depthnet.variables
 
 
 @pytest.fixture(scope="module")
@@ -102,12 +102,12 @@ def test_depthnet_parameter_count(depth_golden, depth_vars):
 
 @pytest.fixture(scope="module")
 def pose_golden(golden_posenet):
-    return golden_posenet[0]
+    return golden_posenet.data
 
 
 @pytest.fixture(scope="module")
 def pose_vars(golden_posenet):
-    return golden_posenet[1]
+    return golden_posenet.variables
 
 
 def test_posenet_parity(pose_golden, pose_vars):

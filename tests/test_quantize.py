@@ -25,12 +25,6 @@ from tests.marks import slow
 SIZE = (64, 96)
 
 
-@pytest.fixture(scope="module")
-def tiny_root(smoke_root):
-    """The smoke config's synthetic set (64x96), which the trained checkpoint below trains on."""
-    return smoke_root
-
-
 # ---------------------------------------------------------------------------------------------
 # frames
 
@@ -86,10 +80,10 @@ def test_frames_from_a_video_are_spread_over_it_and_disjoint(tmp_path):
         np.testing.assert_array_equal(x, decoded[k])  # prepared as inference prepares a frame
 
 
-def test_frames_from_a_dataset_root_check_on_validation_scenes_with_gt(tiny_root):
-    fr = quantize.frames_for_quantization(tiny_root, *SIZE, calibration_frames=5, check_frames=3)
+def test_frames_from_a_dataset_root_check_on_validation_scenes_with_gt(smoke_root):
+    fr = quantize.frames_for_quantization(smoke_root, *SIZE, calibration_frames=5, check_frames=3)
     assert len(fr.calibration) == 5 and len(fr.check) == 3
-    assert all(n.startswith(tuple((tiny_root / "training" / "val.txt").read_text().split())) for n in fr.check_names)
+    assert all(n.startswith(tuple((smoke_root / "training" / "val.txt").read_text().split())) for n in fr.check_names)
     assert len(fr.check_gt) == 3 and all(g.shape == SIZE and (g > 0).mean() > 0.5 for g in fr.check_gt)
 
 
@@ -285,9 +279,9 @@ def _export(ckpt, out, *extra):
 
 
 @slow()
-def test_int8_export_of_a_trained_model_passes_the_op_list_and_the_gate(trained_checkpoint, tiny_root, tmp_path):
+def test_int8_export_of_a_trained_model_passes_the_op_list_and_the_gate(trained_checkpoint, smoke_root, tmp_path):
     out = tmp_path / "depthnet.onnx"
-    assert _export(trained_checkpoint, out, "--int8", "cpu", "--calibration", str(tiny_root),
+    assert _export(trained_checkpoint, out, "--int8", "cpu", "--calibration", str(smoke_root),
                    "--calibration-frames", "8", "--check-frames", "4") == 0
     q_path = tmp_path / "depthnet_int8_cpu.onnx"
     q = onnx.load(str(q_path))
@@ -304,7 +298,7 @@ def test_int8_export_of_a_trained_model_passes_the_op_list_and_the_gate(trained_
     assert 0 < report["vs_fp32"]["abs_rel"] <= 0.01 and report["vs_fp32"]["delta1"] > 0.99
     assert set(report["vs_gt"]) == {"fp32", "copy"} and "abs_rel" in report["vs_gt"]["copy"]
     # the report's figures are what the written file gives
-    frames = quantize.frames_for_quantization(tiny_root, *SIZE, calibration_frames=8, check_frames=4)
+    frames = quantize.frames_for_quantization(smoke_root, *SIZE, calibration_frames=8, check_frames=4)
     fp32 = onnx.load(str(out))
     again = quantize.accuracy(q, fp32, frames, level="all")
     assert again["vs_fp32"]["abs_rel"] == pytest.approx(report["vs_fp32"]["abs_rel"], rel=1e-6)
@@ -318,10 +312,10 @@ def test_int8_export_of_a_trained_model_passes_the_op_list_and_the_gate(trained_
 
 
 @slow()
-def test_too_strict_int8_gate_refuses_to_write_and_says_why(trained_checkpoint, tiny_root, tmp_path, capsys):
+def test_too_strict_int8_gate_refuses_to_write_and_says_why(trained_checkpoint, smoke_root, tmp_path, capsys):
     out_dir = tmp_path / "out"
     out_dir.mkdir()
-    rc = _export(trained_checkpoint, out_dir / "depthnet.onnx", "--int8", "tensorrt", "--calibration", str(tiny_root),
+    rc = _export(trained_checkpoint, out_dir / "depthnet.onnx", "--int8", "tensorrt", "--calibration", str(smoke_root),
                  "--calibration-frames", "4", "--check-frames", "2", "--int8-max-abs-rel", "1e-7")
     err = capsys.readouterr().err
     assert rc == 2
