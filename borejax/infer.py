@@ -50,11 +50,12 @@ from typing import Any, Iterator, Sequence
 import numpy as np
 
 from borejax import input_size
+# The checkpoint side lives in the library (borejax.predict); this command line uses it.
+from borejax.predict import DEFAULT_HEIGHT, DEFAULT_WIDTH, UserError, depth_forward, load_depthnet
 from borejax_deploy.estimator import backproject
 from borejax_deploy.prepare import crop_intrinsics, input_box, network_input, resize_back
 
 VIDEO_EXTENSIONS = (".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v")
-DEFAULT_HEIGHT, DEFAULT_WIDTH = 256, 320
 PNG_SCALE = 1000.0  # 16-bit depth png counts per metre (millimetres)
 
 __all__ = [
@@ -74,62 +75,8 @@ __all__ = [
 ]
 
 
-class UserError(Exception):
-    """A problem the user can fix (bad flag, missing or unreadable file); printed without a trace."""
-
-
 # ----------------------------------------------------------------------------------------------
 # model
-
-
-def load_depthnet(checkpoint: str | os.PathLike) -> tuple[Any, dict, dict]:
-    """(DepthNet module, variables, metadata) from a checkpoint folder or a training workdir.
-
-    Raises UserError naming the folder when it is missing, not a DepthNet checkpoint, or holds
-    variables whose names / shapes do not fit ``DepthNet(metadata["encoder"])``.
-    """
-    from borejax import ops
-    from borejax.checkpoint import MismatchError, check_fits, load_variables
-    from borejax.convert import expected_shapes
-    from borejax.models import DepthNet
-
-    try:
-        variables, meta = load_variables(checkpoint)
-    except (FileNotFoundError, ValueError, OSError) as exc:
-        raise UserError(f"--checkpoint {checkpoint}: {exc}") from None
-    except Exception as exc:  # orbax raises assorted types for a corrupt folder
-        raise UserError(f"--checkpoint {checkpoint}: cannot read the checkpoint ({type(exc).__name__}: {exc})") from None
-    if meta.get("model") != "depthnet":
-        raise UserError(f"--checkpoint {checkpoint}: holds a {meta.get('model')!r} model, expected 'depthnet'")
-    encoder = meta.get("encoder", "mpvit_tiny")
-    try:
-        model = DepthNet(encoder=encoder, ops=ops.for_backend())
-        fresh = expected_shapes("depthnet", encoder=encoder)  # the converter's table of a fresh DepthNet
-    except ValueError as exc:  # an encoder name borejax does not know
-        raise UserError(f"--checkpoint {checkpoint}: {exc}") from None
-    try:
-        check_fits(f"--checkpoint {checkpoint}", variables, fresh, f"DepthNet(encoder={encoder!r})")
-    except MismatchError as exc:
-        raise UserError(str(exc)) from None
-    return model, variables, meta
-
-
-_FORWARD = None
-
-
-def depth_forward():
-    """The jitted ``f(model, variables, images) -> depth`` shared by infer, evaluate and export.
-
-    ``images`` (B, H, W, 3) float32 RGB in [0, 1], ``depth`` (B, H, W, 1). The model is a static
-    argument (flax modules hash by their fields), the variables a traced one: every caller with
-    the same model and shapes reuses one compilation (:func:`borejax.predict.new_forward`'s program).
-    """
-    global _FORWARD
-    if _FORWARD is None:
-        from borejax.predict import new_forward
-
-        _FORWARD = new_forward()
-    return _FORWARD
 
 
 def make_predictor(model: Any, variables: Any):

@@ -24,7 +24,16 @@ from borejax import input_size
 from borejax_deploy import DepthEstimator as OnnxDepthEstimator
 from borejax_deploy import Estimator
 
-__all__ = ["DepthEstimator", "OnnxDepthEstimator", "new_forward"]
+__all__ = ["DEFAULT_HEIGHT", "DEFAULT_WIDTH", "DepthEstimator", "OnnxDepthEstimator", "UserError", "depth_forward",
+           "load_depthnet", "new_forward"]
+
+DEFAULT_HEIGHT, DEFAULT_WIDTH = 256, 320  # the network size when neither the caller nor the checkpoint says
+
+
+class UserError(Exception):
+    """A problem the user can fix (bad flag, missing or unreadable file); printed without a trace."""
+
+
 
 
 def new_forward() -> Callable:
@@ -40,6 +49,54 @@ def new_forward() -> Callable:
         return model.apply(variables, normalize_image(images))
 
     return jax.jit(apply, static_argnums=0)
+
+
+def load_depthnet(checkpoint: str | os.PathLike) -> tuple[Any, dict, dict]:
+    """(DepthNet module, variables, metadata) from a checkpoint folder or a training workdir.
+
+    Raises UserError naming the folder when it is missing, not a DepthNet checkpoint, or holds
+    variables whose names / shapes do not fit ``DepthNet(metadata["encoder"])``.
+    """
+    from borejax import ops
+    from borejax.checkpoint import MismatchError, check_fits, load_variables
+    from borejax.convert import expected_shapes
+    from borejax.models import DepthNet
+
+    try:
+        variables, meta = load_variables(checkpoint)
+    except (FileNotFoundError, ValueError, OSError) as exc:
+        raise UserError(f"--checkpoint {checkpoint}: {exc}") from None
+    except Exception as exc:  # orbax raises assorted types for a corrupt folder
+        raise UserError(f"--checkpoint {checkpoint}: cannot read the checkpoint ({type(exc).__name__}: {exc})") from None
+    if meta.get("model") != "depthnet":
+        raise UserError(f"--checkpoint {checkpoint}: holds a {meta.get('model')!r} model, expected 'depthnet'")
+    encoder = meta.get("encoder", "mpvit_tiny")
+    try:
+        model = DepthNet(encoder=encoder, ops=ops.for_backend())
+        fresh = expected_shapes("depthnet", encoder=encoder)  # the converter's table of a fresh DepthNet
+    except ValueError as exc:  # an encoder name borejax does not know
+        raise UserError(f"--checkpoint {checkpoint}: {exc}") from None
+    try:
+        check_fits(f"--checkpoint {checkpoint}", variables, fresh, f"DepthNet(encoder={encoder!r})")
+    except MismatchError as exc:
+        raise UserError(str(exc)) from None
+    return model, variables, meta
+
+
+_FORWARD = None
+
+
+def depth_forward():
+    """The jitted ``f(model, variables, images) -> depth`` shared by infer, evaluate and export.
+
+    ``images`` (B, H, W, 3) float32 RGB in [0, 1], ``depth`` (B, H, W, 1). The model is a static
+    argument (flax modules hash by their fields), the variables a traced one: every caller with
+    the same model and shapes reuses one compilation (:func:`new_forward`'s program).
+    """
+    global _FORWARD
+    if _FORWARD is None:
+        _FORWARD = new_forward()
+    return _FORWARD
 
 
 class DepthEstimator(Estimator):
@@ -59,10 +116,8 @@ class DepthEstimator(Estimator):
     @classmethod
     def from_checkpoint(cls, path: str | os.PathLike, *, height: int | None = None, width: int | None = None,
                         crop: bool = False) -> "DepthEstimator":
-        """A checkpoint folder or training workdir (``borejax.infer --checkpoint``'s). The size
+        """A checkpoint folder or training workdir (what ``borejax.infer --checkpoint`` takes). The size
         defaults to the one the checkpoint was trained at, else infer's default (256 x 320)."""
-        from borejax.infer import DEFAULT_HEIGHT, DEFAULT_WIDTH, load_depthnet
-
         model, variables, meta = load_depthnet(path)
         return cls(model, variables, height=height or int(meta.get("height", DEFAULT_HEIGHT)),
                    width=width or int(meta.get("width", DEFAULT_WIDTH)), crop=crop)

@@ -29,7 +29,7 @@ def validate(depth_net, variables: Any, root: pathlib.Path, config, baseline: bo
     constant prediction's metrics on the same frames."""
     from borejax.data import pipeline
     from borejax.evaluate import evaluate_depth
-    from borejax.infer import depth_forward
+    from borejax.predict import depth_forward
 
     def batches():
         return pipeline.eval_batches(root, "val", height=config.data.height, width=config.data.width,

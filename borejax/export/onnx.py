@@ -416,7 +416,7 @@ def export_depthnet(
     n_check = 2 if dynamic_batch else batch_size
     image = np.random.default_rng(seed).uniform(0.0, 1.0, (n_check, 3, height, width)).astype(np.float32)
     t0 = time.perf_counter()
-    from borejax.infer import depth_forward
+    from borejax.predict import depth_forward
 
     # The reference is the model as trained and served in JAX (on CPU its depthwise convs run as
     # shifted sums, not the grouped convs in the graph: an independent implementation).

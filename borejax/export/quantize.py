@@ -139,7 +139,8 @@ def frames_for_quantization(
     """
     from borejax.data import DataError
     from borejax.data import io as dio
-    from borejax.infer import UserError, count_frames, iter_frames
+    from borejax.infer import count_frames, iter_frames
+    from borejax.predict import UserError
     from borejax_deploy.prepare import network_input
 
     if calibration_frames < 1 or check_frames < 1:
