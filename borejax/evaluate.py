@@ -103,7 +103,7 @@ def evaluate_depth(
                          "(without it its score is just its arbitrary value)")
     cap = max_depth if max_depth is not None else metrics.MAX_DEPTH.get(dataset, metrics.GENERIC_MAX_DEPTH)
     protocol = dataset if crop else "none"
-    from borejax.infer import depth_forward
+    from borejax.predict import depth_forward
 
     forward = depth_forward()
     rows, const_rows, accs, comps, sources = [], [], [], [], set()
@@ -233,7 +233,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     from borejax import metrics
     from borejax.data import DataError
     from borejax.data.io import write_json
-    from borejax.infer import UserError, load_depthnet
+    from borejax.predict import UserError, load_depthnet
 
     args = build_parser().parse_args(argv)
     protocol, cap, (h_def, w_def) = _PROTOCOL[args.dataset]

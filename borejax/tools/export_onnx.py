@@ -80,7 +80,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     from borejax.export.onnx import ExportError, export_depthnet
-    from borejax.infer import UserError, load_depthnet
+    from borejax.predict import UserError, load_depthnet
 
     try:
         for flag, v in (("--height", args.height), ("--width", args.width)):
